@@ -1,0 +1,356 @@
+"""Explicit dynamics: central differences (explicit Newmark, Sec. 4), critical time step,
+quasi-static controls (mass scaling, mass-proportional damping, dynamic relaxation) and the
+energy balance.
+
+Time step. The critical step of central differences is 2/omega_max. It is estimated from the
+wave speeds over the smallest particle spacing s (Belytschko et al., Nonlinear Finite Elements,
+Sec. 6.3): membrane  s / c_m, c_m = sqrt(E / (rho (1 - nu^2))); transverse shear  s / c_s,
+c_s = sqrt(k G / rho); rotations  2 / omega_r with omega_r^2 = (12 k G / (rho t^2) + (2 c_m / s)^2)
+/ s_I, s_I the rotary-inertia scale factor ("auto" makes omega_r <= 2 c_m / s, as is usual for
+explicit shells). It is checked against a power-iteration estimate of omega_max of the
+linearised discrete model; the smaller of the two limits times the safety factor is used.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import kernels
+from .boundary import BoundaryArrays, compile_boundary
+from .kernel import cubic_spline_array
+from .material import membrane_stiffness
+from .model import Model
+
+ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
+                "damping_dissipation", "filter_dissipation", "kinetic_damping_removed",
+                "balance_error")
+
+
+@dataclass
+class ExplicitSettings:
+    """Controls of an explicit run (all in the model's units)."""
+
+    duration: float
+    safety_factor: float = 0.8
+    viscosity: float = 1.0  # mu of Eq. (8), paper: 1 <= mu <= 4
+    hourglass: float = 0.05  # hourglass penalty coefficient (0 switches it off)
+    normal_filter: float = 0.01  # alpha of Eq. (26)
+    damping: float = 0.0  # mass-proportional damping coefficient (1/time)
+    mass_scaling: float = 1.0  # density factor for mass and rotary inertia
+    rotary_inertia_scaling: str | float = "auto"
+    dynamic_relaxation: bool = False  # kinetic damping towards a static state
+    output_interval: float | None = None  # time between history outputs
+    field_interval: float | None = None  # time between field outputs
+    threads: int | None = None
+
+    def __post_init__(self):
+        if not self.duration > 0:
+            raise ValueError("duration must be > 0")
+        if not self.safety_factor > 0:
+            raise ValueError("safety_factor must be > 0")
+
+
+@dataclass
+class State:
+    """Configuration of the particles at time t (plain arrays)."""
+
+    t: float
+    x: np.ndarray  # (n, 3) positions
+    v: np.ndarray  # (n, 3) velocities at t - dt/2
+    R: np.ndarray  # (n, 3, 3) total rotation of each particle
+    d: np.ndarray  # (n, 3) director (pseudo-normal) d = R N
+    omega: np.ndarray  # (n, 3) angular velocities at t - dt/2
+
+    @classmethod
+    def reference(cls, model: Model) -> "State":
+        n = model.n
+        return cls(0.0, model.positions.copy(), np.zeros((n, 3)), np.tile(np.eye(3), (n, 1, 1)),
+                   model.normals.copy(), np.zeros((n, 3)))
+
+    def copy(self) -> "State":
+        return State(self.t, self.x.copy(), self.v.copy(), self.R.copy(), self.d.copy(),
+                     self.omega.copy())
+
+
+@dataclass
+class Workspace:
+    """Force and scratch arrays of the compiled loop; after each step they describe the state."""
+
+    grad_x: np.ndarray
+    grad_d: np.ndarray
+    P: np.ndarray
+    Q: np.ndarray
+    S: np.ndarray
+    resultants: np.ndarray  # (n, 8) N11 N22 N12 M11 M22 M12 T1 T2 (local frame)
+    strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local frame)
+    energy: np.ndarray  # (n,) strain energy per particle
+    f_pair: np.ndarray
+    f_visc: np.ndarray
+    e_hg: np.ndarray  # (n,) hourglass energy per particle
+    f_cons: np.ndarray  # (n, 3) -dPi/dx
+    tau: np.ndarray  # (n, 3) internal moments
+    f_ext: np.ndarray
+    v_new: np.ndarray
+    omega_new: np.ndarray
+    d_tmp: np.ndarray
+    work: np.ndarray
+    reaction_force: np.ndarray  # (n, 3)
+    reaction_moment: np.ndarray  # (n, 3)
+    acc: np.ndarray  # energy accumulators
+
+    @classmethod
+    def allocate(cls, n: int) -> "Workspace":
+        z = np.zeros
+        return cls(z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
+                   z((n, 8)), z(n), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)),
+                   z((n, 3)), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z(6))
+
+    def as_tuple(self):
+        return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
+                self.energy, self.f_pair, self.f_visc, self.e_hg, self.f_cons, self.tau,
+                self.f_ext, self.v_new, self.omega_new, self.d_tmp, self.work,
+                self.reaction_force, self.reaction_moment, self.acc)
+
+
+def hourglass_pair_stiffness(model: Model) -> np.ndarray:
+    """k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel."""
+    nb = model.neighbours
+    a, b = nb.owner, nb.idx
+    t = 0.5 * (model.thickness[a] + model.thickness[b])
+    Cm = membrane_stiffness(model.material.E, model.material.nu, t)
+    return Cm * model.areas[a] * model.areas[b] * model.pair_kernel / model.pair_distance ** 2
+
+
+@dataclass
+class Mechanics:
+    """Everything the compiled force function needs: model arrays and settings."""
+
+    model: Model
+    mass: np.ndarray
+    inertia: np.ndarray
+    hourglass: float
+    viscosity: float
+    khg: np.ndarray = field(init=False)
+    w_self: np.ndarray = field(init=False)
+
+    def __post_init__(self):
+        m = self.model
+        self.khg = hourglass_pair_stiffness(m)
+        self.w_self = cubic_spline_array(np.zeros(m.n), m.h) * m.areas
+
+    @property
+    def sound_speed(self) -> float:
+        mat = self.model.material
+        rho = float(np.mean(self.mass / (self.model.thickness * self.model.areas)))
+        return math.sqrt(mat.E / (rho * (1.0 - mat.nu ** 2)))
+
+    def force_args(self):
+        m = self.model
+        nb = m.neighbours
+        mat = m.material
+        return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
+                m.metric_ref, m.curvature_ref, m.shear_ref, m.pair_coords, self.khg,
+                m.pair_kernel_slope, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
+                float(np.mean(self.mass / (m.thickness * m.areas))), self.hourglass,
+                self.viscosity, self.sound_speed)
+
+
+def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) -> Workspace:
+    """Internal forces and moments of a configuration (x, d); callable on its own.
+
+    Returns the workspace: f_cons = -dPi/dx (elastic + hourglass), f_visc (viscous, needs v),
+    tau (moments), energy (strain energy per particle), e_hg, resultants, strains.
+    """
+    n = mech.model.n
+    ws = ws or Workspace.allocate(n)
+    v = np.zeros((n, 3)) if v is None else v
+    a = mech.force_args()
+    kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
+                            np.ascontiguousarray(d, float), *a, ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
+                            ws.strains, ws.energy, ws.f_pair, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+    return ws
+
+
+@dataclass
+class TimeStep:
+    """The critical time step estimates and the step used."""
+
+    membrane: float
+    shear: float
+    rotation: float
+    power_iteration: float
+    rotary_inertia_scale: float
+    safety_factor: float
+    dt: float
+
+    @property
+    def governing(self) -> str:
+        lims = {"membrane": self.membrane, "shear": self.shear, "rotation": self.rotation,
+                "power_iteration": self.power_iteration}
+        return min(lims, key=lims.get)
+
+
+def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> float:
+    """Scale factor on the rotary inertia so that rotations do not govern the time step."""
+    if setting != "auto":
+        return float(setting)
+    mat = model.material
+    s = float(np.min(model.min_pair_distance))
+    t = float(np.min(model.thickness))
+    rho = mat.rho * mass_scaling
+    c_m = math.sqrt(mat.E / (rho * (1 - mat.nu ** 2)))
+    om_r2 = 12 * mat.shear_factor * mat.G / (rho * t * t) + (2 * c_m / s) ** 2
+    return max(1.0, om_r2 / (2 * c_m / s) ** 2)
+
+
+def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0) -> float:
+    """omega_max of the linearised model at the reference state, by power iteration on
+    M^-1/2 K M^-1/2 with K v from central differences of the internal force (free body)."""
+    m = mech.model
+    n = m.n
+    rng = np.random.default_rng(seed)
+    z = rng.standard_normal((n, 6))
+    sm = np.sqrt(np.repeat(mech.mass[:, None], 3, 1))
+    si = np.sqrt(np.repeat(mech.inertia[:, None], 3, 1))
+    ws = Workspace.allocate(n)
+    lam = 0.0
+    for _ in range(iterations):
+        z /= np.linalg.norm(z)
+        u = z[:, :3] / sm
+        th = z[:, 3:] / si
+        th -= np.sum(th * m.normals, 1, keepdims=True) * m.normals
+        eps = 1e-7 * float(np.max(m.spacing)) / max(float(np.max(np.abs(u))), 1e-300)
+        out = []
+        for sgn in (1.0, -1.0):
+            x = m.positions + sgn * eps * u
+            d = np.array([kernels.rodrigues(*(sgn * eps * th[i])) @ m.normals[i] for i in range(n)])
+            internal_forces(mech, x, d, ws=ws)
+            out.append(np.hstack([ws.f_cons.copy(), ws.tau.copy()]))
+        Kz = -(out[0] - out[1]) / (2 * eps)
+        Kz[:, :3] /= sm
+        Kz[:, 3:] /= si
+        lam = float(np.sum(Kz * z))
+        z = Kz
+    return math.sqrt(max(lam, 0.0))
+
+
+def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics | None = None,
+                       power_iteration: bool = True) -> TimeStep:
+    """Wave-speed estimates of the critical step (and a power-iteration check), see module doc."""
+    mat = model.material
+    rho = mat.rho * settings.mass_scaling
+    s = float(np.min(model.min_pair_distance))
+    t = float(np.min(model.thickness))
+    c_m = math.sqrt(mat.E / (rho * (1 - mat.nu ** 2)))
+    c_s = math.sqrt(mat.shear_factor * mat.G / rho)
+    s_I = rotary_inertia_scale(model, settings.rotary_inertia_scaling, settings.mass_scaling)
+    om_r = math.sqrt((12 * mat.shear_factor * mat.G / (rho * t * t) + (2 * c_m / s) ** 2) / s_I)
+    dt_m, dt_s, dt_r = s / c_m, s / c_s, 2.0 / om_r
+    dt_p = math.inf
+    if power_iteration and mech is not None:
+        dt_p = 2.0 / max_frequency(mech)
+    dt = settings.safety_factor * min(dt_m, dt_s, dt_r, dt_p)
+    return TimeStep(dt_m, dt_s, dt_r, dt_p, s_I, settings.safety_factor, dt)
+
+
+@dataclass
+class Energies:
+    """Energies at one instant (see ENERGY_NAMES)."""
+
+    internal: float
+    hourglass: float
+    kinetic: float
+    external_work: float
+    viscous_dissipation: float
+    damping_dissipation: float
+    filter_dissipation: float
+    kinetic_damping_removed: float
+
+    @property
+    def balance_error(self) -> float:
+        """Stored + kinetic + dissipated energy minus the work done on the structure."""
+        return (self.internal + self.hourglass + self.kinetic + self.viscous_dissipation
+                + self.damping_dissipation + self.filter_dissipation
+                + self.kinetic_damping_removed - self.external_work)
+
+    @property
+    def relative_balance_error(self) -> float:
+        scale = max(abs(self.external_work), self.internal + self.hourglass + self.kinetic,
+                    1e-300)
+        return abs(self.balance_error) / scale
+
+    def as_dict(self) -> dict:
+        out = {k: getattr(self, k) for k in ENERGY_NAMES[:-1]}
+        out["balance_error"] = self.balance_error
+        return out
+
+
+def energies_of(ws: Workspace) -> Energies:
+    acc = ws.acc
+    return Energies(float(np.sum(ws.energy)), float(np.sum(ws.e_hg)), float(acc[5]),
+                    float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]), float(acc[4]))
+
+
+class ExplicitSolver:
+    """Central-difference integration of a model under boundary conditions.
+
+    ``step(nsteps)`` advances inside one compiled call; ``run`` drives a whole analysis and
+    calls ``monitor(solver)`` at every output interval.
+    """
+
+    def __init__(self, model: Model, conditions, settings: ExplicitSettings,
+                 power_iteration: bool = True):
+        self.model = model
+        self.settings = settings
+        self.boundary: BoundaryArrays = compile_boundary(model, conditions)
+        s_I = rotary_inertia_scale(model, settings.rotary_inertia_scaling, settings.mass_scaling)
+        self.mech = Mechanics(model, model.mass * settings.mass_scaling,
+                              model.rotary_inertia * settings.mass_scaling * s_I,
+                              settings.hourglass, settings.viscosity)
+        self.time_step = critical_time_step(model, settings, self.mech, power_iteration)
+        self.dt = self.time_step.dt
+        self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
+        self.state = State.reference(model)
+        self.ws = Workspace.allocate(model.n)
+        self.step_count = 0
+        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+
+    def step(self, nsteps: int):
+        s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state
+        a = mech.force_args()
+        st.t = kernels.advance(
+            int(nsteps), self.dt, st.t, m.positions, m.normals, a[0], a[1], a[2], a[3], a[4],
+            a[5], a[6], a[7], a[8], a[9], a[10], m.pair_kernel, a[11], mech.w_self, m.areas,
+            m.thickness, mech.mass, mech.inertia, a[14], a[15], a[16], a[17], a[18], a[19],
+            a[20], float(s.normal_filter), float(s.damping), bool(s.dynamic_relaxation),
+            st.x, st.v, st.R, st.d, st.omega, *self.boundary.as_tuple(), *ws.as_tuple())
+        self.step_count += int(nsteps)
+
+    @property
+    def energies(self) -> Energies:
+        return energies_of(self.ws)
+
+    def reaction(self, particles) -> np.ndarray:
+        """Sum of the support reaction forces on a particle set."""
+        return self.ws.reaction_force[np.asarray(particles)].sum(axis=0)
+
+    def run(self, monitor=None, progress=None) -> float:
+        """Integrate to the end of the analysis; returns the wall time in seconds."""
+        s = self.settings
+        interval = s.output_interval or s.duration / 200.0
+        chunk = max(1, int(round(interval / self.dt)))
+        t0 = time.perf_counter()
+        if monitor is not None:
+            monitor(self)
+        while self.step_count < self.nsteps:
+            k = min(chunk, self.nsteps - self.step_count)
+            self.step(k)
+            if monitor is not None:
+                monitor(self)
+            if progress is not None:
+                progress(self)
+        return time.perf_counter() - t0

@@ -1,0 +1,552 @@
+"""Compiled hot loops: internal forces of the SPH shell and the explicit time-step loop.
+
+Discrete form. The internal forces are the exact derivatives of the discrete strain energy
+
+    Pi = sum_a A_a w_a(grad x_a, grad d_a, d_a),   w = 1/2 (N:eps + M:kappa + T.gamma),
+
+with the corrected gradients grad f_a = sum_b (f_b - f_a) G_ab (Eq. 4). This is the
+variationally consistent counterpart of the symmetric sum of Eq. (10): with
+P_a = dPi/d(grad x_a) (the nominal stress resultant, Eq. 20 integrated over the particle area),
+
+    f_b = - sum_{c in N(b)} P_c G_cb + P_b sum_c G_bc          (translations, Eq. 21)
+    m_b = - d_b x [ dPi/dd_b ]                                  (rotations, Eqs. 22-23)
+
+We use it rather than Eq. (10) because (i) forces and energy can never disagree, so the energy
+balance is a real check; (ii) linear and angular momentum are conserved exactly for any
+corrected kernel (Pi is invariant under rigid motions), which Eq. (10) with corrected kernels
+is not; (iii) its tangent is the symmetric Hessian of Pi, needed for linear buckling.
+
+Hourglass control (zero-energy modes of the collocated corrected gradient): a penalty energy
+in the spirit of Ganzenmueller (CMAME 2015) and Wu, Zhang & Hu (JCP 2024) on the mismatch between
+the actual separation of two particles and the one predicted by the mean of their deformation
+gradients, e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a). The mean makes e vanish for any
+field quadratic in the reference coordinates (pure bending) as well as for rigid motions, so the
+penalty acts on the checkerboard modes only. Its energy is stored (reported as hourglass energy).
+
+Artificial viscosity: the pairwise Monaghan-type term of Eq. (8), Pi_0ab of Eq. (10), acting
+along the current line between particles (momentum conserving, dissipative).
+
+All per-particle loops are gathers over symmetric neighbour lists (no scatter), so they run in
+parallel (prange) with results independent of the number of threads.
+"""
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contravariant_tensor,
+                         to_local_tensor)
+from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
+                       transverse_shear_resultant)
+
+
+# --------------------------------------------------------------------------------------------
+# internal forces
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, parallel=True)
+def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
+                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad)."""
+    n = x.shape[0]
+    for a in prange(n):
+        xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
+        da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
+        a1x = a1y = a1z = a2x = a2y = a2z = 0.0
+        d1x = d1y = d1z = d2x = d2y = d2z = 0.0
+        for p in range(ptr[a], ptr[a + 1]):  # Eq. (4): grad f_a = sum_b (f_b - f_a) G_ab
+            b = idx[p]
+            g0 = G[p, 0]
+            g1 = G[p, 1]
+            dx0 = x[b, 0] - xa0
+            dx1 = x[b, 1] - xa1
+            dx2 = x[b, 2] - xa2
+            dd0 = d[b, 0] - da0
+            dd1 = d[b, 1] - da1
+            dd2 = d[b, 2] - da2
+            a1x += dx0 * g0
+            a1y += dx1 * g0
+            a1z += dx2 * g0
+            a2x += dx0 * g1
+            a2y += dx1 * g1
+            a2z += dx2 * g1
+            d1x += dd0 * g0
+            d1y += dd1 * g0
+            d1z += dd2 * g0
+            d2x += dd0 * g1
+            d2y += dd1 * g1
+            d2z += dd2 * g1
+        grad_x[a, 0, 0] = a1x
+        grad_x[a, 1, 0] = a1y
+        grad_x[a, 2, 0] = a1z
+        grad_x[a, 0, 1] = a2x
+        grad_x[a, 1, 1] = a2y
+        grad_x[a, 2, 1] = a2z
+        grad_d[a, 0, 0] = d1x
+        grad_d[a, 1, 0] = d1y
+        grad_d[a, 2, 0] = d1z
+        grad_d[a, 0, 1] = d2x
+        grad_d[a, 1, 1] = d2y
+        grad_d[a, 2, 1] = d2z
+        e00, e11, e01 = membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z,
+                                        metric_ref[a, 0, 0], metric_ref[a, 1, 1],
+                                        metric_ref[a, 0, 1])
+        k00, k11, k01 = bending_strain(a1x, a1y, a1z, a2x, a2y, a2z, d1x, d1y, d1z,
+                                       d2x, d2y, d2z, curv_ref[a, 0, 0], curv_ref[a, 1, 1],
+                                       curv_ref[a, 0, 1])
+        c0, c1 = shear_strain(a1x, a1y, a1z, a2x, a2y, a2z, da0, da1, da2,
+                              shear_ref[a, 0], shear_ref[a, 1])
+        K00, K01, K10, K11 = K[a, 0, 0], K[a, 0, 1], K[a, 1, 0], K[a, 1, 1]
+        le00, le11, le01 = to_local_tensor(K00, K01, K10, K11, e00, e11, e01)  # Eq. (18)
+        lk00, lk11, lk01 = to_local_tensor(K00, K01, K10, K11, k00, k11, k01)
+        lg0 = K00 * c0 + K10 * c1
+        lg1 = K01 * c0 + K11 * c1
+        t = thick[a]
+        N00, N11, N01 = plane_stress_resultant(membrane_stiffness(E, nu, t), nu, le00, le11, le01)
+        M00, M11, M01 = plane_stress_resultant(bending_stiffness(E, nu, t), nu, lk00, lk11, lk01)
+        T0, T1 = transverse_shear_resultant(E, nu, t, kshear, lg0, lg1)
+        res[a, 0] = N00
+        res[a, 1] = N11
+        res[a, 2] = N01
+        res[a, 3] = M00
+        res[a, 4] = M11
+        res[a, 5] = M01
+        res[a, 6] = T0
+        res[a, 7] = T1
+        strain[a, 0] = le00
+        strain[a, 1] = le11
+        strain[a, 2] = le01
+        strain[a, 3] = lk00
+        strain[a, 4] = lk11
+        strain[a, 5] = lk01
+        strain[a, 6] = lg0
+        strain[a, 7] = lg1
+        A = area[a]
+        energy[a] = 0.5 * A * (N00 * le00 + N11 * le11 + 2.0 * N01 * le01
+                               + M00 * lk00 + M11 * lk11 + 2.0 * M01 * lk01
+                               + T0 * lg0 + T1 * lg1)
+        n00, n11, n01 = to_contravariant_tensor(K00, K01, K10, K11, N00, N11, N01)
+        m00, m11, m01 = to_contravariant_tensor(K00, K01, K10, K11, M00, M11, M01)
+        s0 = K00 * T0 + K01 * T1
+        s1 = K10 * T0 + K11 * T1
+        # dPi/d a_g = A (N^gb a_b + M^gb d_b + T^g d)   dPi/d d_g = A M^ag a_a   dPi/dd = A T^a a_a
+        P[a, 0, 0] = A * (n00 * a1x + n01 * a2x + m00 * d1x + m01 * d2x + s0 * da0)
+        P[a, 1, 0] = A * (n00 * a1y + n01 * a2y + m00 * d1y + m01 * d2y + s0 * da1)
+        P[a, 2, 0] = A * (n00 * a1z + n01 * a2z + m00 * d1z + m01 * d2z + s0 * da2)
+        P[a, 0, 1] = A * (n01 * a1x + n11 * a2x + m01 * d1x + m11 * d2x + s1 * da0)
+        P[a, 1, 1] = A * (n01 * a1y + n11 * a2y + m01 * d1y + m11 * d2y + s1 * da1)
+        P[a, 2, 1] = A * (n01 * a1z + n11 * a2z + m01 * d1z + m11 * d2z + s1 * da2)
+        Q[a, 0, 0] = A * (m00 * a1x + m01 * a2x)
+        Q[a, 1, 0] = A * (m00 * a1y + m01 * a2y)
+        Q[a, 2, 0] = A * (m00 * a1z + m01 * a2z)
+        Q[a, 0, 1] = A * (m01 * a1x + m11 * a2x)
+        Q[a, 1, 1] = A * (m01 * a1y + m11 * a2y)
+        Q[a, 2, 1] = A * (m01 * a1z + m11 * a2z)
+        S[a, 0] = A * (s0 * a1x + s1 * a2x)
+        S[a, 1] = A * (s0 * a1y + s1 * a2y)
+        S[a, 2] = A * (s0 * a1z + s1 * a2z)
+
+
+@njit(cache=True, parallel=True)
+def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
+    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
+    n = x.shape[0]
+    for a in prange(n):
+        fx = fy = fz = 0.0
+        vx = vy = vz = 0.0
+        p00 = p10 = p20 = p01 = p11 = p21 = 0.0
+        s0 = s1 = s2 = 0.0
+        energy = 0.0
+        a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
+        a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            dx0 = x[b, 0] - x[a, 0]
+            dx1 = x[b, 1] - x[a, 1]
+            dx2 = x[b, 2] - x[a, 2]
+            if c_hg > 0.0:
+                c0, c1, c2 = coef[p, 0], coef[p, 1], coef[p, 2]
+                q = rev[p]
+                r0, r1, r2 = coef[q, 0], coef[q, 1], coef[q, 2]
+                # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d
+                e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * d[a, 0]
+                                  - r0 * grad_x[b, 0, 0] - r1 * grad_x[b, 0, 1] - r2 * d[b, 0])
+                e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * d[a, 1]
+                                  - r0 * grad_x[b, 1, 0] - r1 * grad_x[b, 1, 1] - r2 * d[b, 1])
+                e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * d[a, 2]
+                                  - r0 * grad_x[b, 2, 0] - r1 * grad_x[b, 2, 1] - r2 * d[b, 2])
+                k = c_hg * khg[p]
+                energy += 0.5 * k * (e0 * e0 + e1 * e1 + e2 * e2)
+                fx += 2.0 * k * e0
+                fy += 2.0 * k * e1
+                fz += 2.0 * k * e2
+                p00 -= k * e0 * c0
+                p10 -= k * e1 * c0
+                p20 -= k * e2 * c0
+                p01 -= k * e0 * c1
+                p11 -= k * e1 * c1
+                p21 -= k * e2 * c1
+                s0 -= k * e0 * c2
+                s1 -= k * e1 * c2
+                s2 -= k * e2 * c2
+            if mu_visc > 0.0:
+                w0 = v[a, 0] - v[b, 0]
+                w1 = v[a, 1] - v[b, 1]
+                w2 = v[a, 2] - v[b, 2]
+                r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+                # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx
+                th = -(w0 * dx0 + w1 * dx1 + w2 * dx2) / r
+                if th < 0.0:
+                    pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
+                    tb = 0.5 * (thick[a] + thick[b])
+                    coefv = rho * tb * area[a] * area[b] * pi_ab * (-dwk[p]) / r
+                    vx -= coefv * dx0  # pushes a away from b
+                    vy -= coefv * dx1
+                    vz -= coefv * dx2
+        f_pair[a, 0] = fx
+        f_pair[a, 1] = fy
+        f_pair[a, 2] = fz
+        f_visc[a, 0] = vx
+        f_visc[a, 1] = vy
+        f_visc[a, 2] = vz
+        e_hg[a] = energy
+        P[a, 0, 0] += p00
+        P[a, 1, 0] += p10
+        P[a, 2, 0] += p20
+        P[a, 0, 1] += p01
+        P[a, 1, 1] += p11
+        P[a, 2, 1] += p21
+        S[a, 0] += s0
+        S[a, 1] += s1
+        S[a, 2] += s2
+
+
+@njit(cache=True, parallel=True)
+def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
+    """Pass 3: f_b = -dPi/dx_b (Eq. 21) and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
+    n = d.shape[0]
+    for b in prange(n):
+        g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
+        g1 = -(P[b, 1, 0] * gsum[b, 0] + P[b, 1, 1] * gsum[b, 1])
+        g2 = -(P[b, 2, 0] * gsum[b, 0] + P[b, 2, 1] * gsum[b, 1])
+        h0 = S[b, 0] - (Q[b, 0, 0] * gsum[b, 0] + Q[b, 0, 1] * gsum[b, 1])
+        h1 = S[b, 1] - (Q[b, 1, 0] * gsum[b, 0] + Q[b, 1, 1] * gsum[b, 1])
+        h2 = S[b, 2] - (Q[b, 2, 0] * gsum[b, 0] + Q[b, 2, 1] * gsum[b, 1])
+        for p in range(ptr[b], ptr[b + 1]):
+            c = idx[p]
+            q = rev[p]  # pair (c, b): G_cb
+            w0 = G[q, 0]
+            w1 = G[q, 1]
+            g0 += P[c, 0, 0] * w0 + P[c, 0, 1] * w1
+            g1 += P[c, 1, 0] * w0 + P[c, 1, 1] * w1
+            g2 += P[c, 2, 0] * w0 + P[c, 2, 1] * w1
+            h0 += Q[c, 0, 0] * w0 + Q[c, 0, 1] * w1
+            h1 += Q[c, 1, 0] * w0 + Q[c, 1, 1] * w1
+            h2 += Q[c, 2, 0] * w0 + Q[c, 2, 1] * w1
+        f_cons[b, 0] = f_pair[b, 0] - g0
+        f_cons[b, 1] = f_pair[b, 1] - g1
+        f_cons[b, 2] = f_pair[b, 2] - g2
+        # m = -d x dPi/dd
+        tau[b, 0] = -(d[b, 1] * h2 - d[b, 2] * h1)
+        tau[b, 1] = -(d[b, 2] * h0 - d[b, 0] * h2)
+        tau[b, 2] = -(d[b, 0] * h1 - d[b, 1] * h0)
+
+
+# --------------------------------------------------------------------------------------------
+# rotations (Eqs. 24-25)
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def rodrigues(t0, t1, t2):
+    """Rotation matrix of the rotation vector t (Eq. 25, Rodrigues' formula)."""
+    th2 = t0 * t0 + t1 * t1 + t2 * t2
+    th = math.sqrt(th2)
+    if th < 1e-8:
+        s = 1.0 - th2 / 6.0
+        c = 0.5 - th2 / 24.0
+    else:
+        s = math.sin(th) / th
+        c = (1.0 - math.cos(th)) / th2
+    R = np.empty((3, 3))
+    R[0, 0] = 1.0 - c * (t1 * t1 + t2 * t2)
+    R[1, 1] = 1.0 - c * (t0 * t0 + t2 * t2)
+    R[2, 2] = 1.0 - c * (t0 * t0 + t1 * t1)
+    R[0, 1] = -s * t2 + c * t0 * t1
+    R[1, 0] = s * t2 + c * t0 * t1
+    R[0, 2] = s * t1 + c * t0 * t2
+    R[2, 0] = -s * t1 + c * t0 * t2
+    R[1, 2] = -s * t0 + c * t1 * t2
+    R[2, 1] = s * t0 + c * t1 * t2
+    return R
+
+
+@njit(cache=True)
+def rotation_vector(R):
+    """Inverse of Rodrigues' formula: the rotation vector of a rotation matrix."""
+    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
+    c = min(1.0, max(-1.0, c))
+    th = math.acos(c)
+    w0 = R[2, 1] - R[1, 2]
+    w1 = R[0, 2] - R[2, 0]
+    w2 = R[1, 0] - R[0, 1]
+    if th < 1e-6:
+        f = 0.5 + th * th / 12.0
+        return f * w0, f * w1, f * w2
+    if th > math.pi - 1e-6:  # near pi: axis from the symmetric part
+        k = np.argmax(np.array([R[0, 0], R[1, 1], R[2, 2]]))
+        ax = np.empty(3)
+        for i in range(3):
+            ax[i] = 0.5 * (R[i, k] + R[k, i]) if i != k else 0.5 * (R[k, k] + 1.0)
+        nrm = math.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
+        return th * ax[0] / nrm, th * ax[1] / nrm, th * ax[2] / nrm
+    f = th / (2.0 * math.sin(th))
+    return f * w0, f * w1, f * w2
+
+
+@njit(cache=True)
+def amplitude(kind, ptr, tt, vv, i, t):
+    """Value at time t of amplitude i: piecewise linear (kind 0) or smooth step (kind 1)."""
+    j0 = ptr[i]
+    j1 = ptr[i + 1]
+    if t <= tt[j0]:
+        return vv[j0]
+    if t >= tt[j1 - 1]:
+        return vv[j1 - 1]
+    j = j0
+    while tt[j + 1] < t:
+        j += 1
+    s = (t - tt[j]) / (tt[j + 1] - tt[j])
+    if kind[i] == 1:
+        s = s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)  # smooth step (C2, Abaqus SMOOTH STEP)
+    return vv[j] + (vv[j + 1] - vv[j]) * s
+
+
+@njit(cache=True)
+def internal_forces(x, v, d, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref, coef,
+                    khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                    grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                    f_cons, tau):
+    """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
+    strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
+                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
+    hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+
+
+@njit(cache=True, parallel=True)
+def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+                          v_new, omega_new):
+    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations)."""
+    n = v.shape[0]
+    for a in prange(n):
+        for k in range(3):
+            f = f_cons[a, k] + f_visc[a, k] + f_ext[a, k] - damping * mass[a] * v[a, k]
+            v_new[a, k] = v[a, k] + dt * f / mass[a]
+            omega_new[a, k] = omega[a, k] + dt * (tau[a, k] / inertia[a] - damping * omega[a, k])
+        # no drilling degree of freedom: keep omega in the tangent plane of the director
+        w = omega_new[a, 0] * d[a, 0] + omega_new[a, 1] * d[a, 1] + omega_new[a, 2] * d[a, 2]
+        for k in range(3):
+            omega_new[a, k] -= w * d[a, k]
+
+
+@njit(cache=True, parallel=True)
+def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
+    """x_{n+1} = x_n + dt v_{n+1/2};  R_{n+1} = exp(dt omega) R_n;  d = R N0 (Eqs. 24-25).
+
+    The angular velocity is the axis of its own increment, so the transport W(dtheta) of
+    Eq. (24) leaves it unchanged: W(theta) theta = theta.
+    """
+    n = x.shape[0]
+    for a in prange(n):
+        for k in range(3):
+            x[a, k] += dt * v_new[a, k]
+        dR = rodrigues(dt * omega_new[a, 0], dt * omega_new[a, 1], dt * omega_new[a, 2])
+        Rn = dR @ R[a]
+        R[a] = Rn
+        for k in range(3):
+            d[a, k] = Rn[k, 0] * N0[a, 0] + Rn[k, 1] * N0[a, 1] + Rn[k, 2] * N0[a, 2]
+
+
+@njit(cache=True, parallel=True)
+def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
+    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised.
+
+    The filter is a rotation of the director; the work it does against the internal moments
+    (energy it removes) is returned per particle in ``work``.
+    """
+    n = d.shape[0]
+    for a in prange(n):
+        work[a] = 0.0
+        ws = w_self[a]  # phi_aa = W(0, h_a) A_a: the particle itself is in its neighbourhood
+        s0 = ws * d[a, 0]
+        s1 = ws * d[a, 1]
+        s2 = ws * d[a, 2]
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            w = wk[p] * area[b]
+            s0 += w * d[b, 0]
+            s1 += w * d[b, 1]
+            s2 += w * d[b, 2]
+            ws += w
+        m0 = s0 / ws
+        m1 = s1 / ws
+        m2 = s2 / ws
+        n0 = d[a, 0] + alpha * (m0 - d[a, 0])
+        n1 = d[a, 1] + alpha * (m1 - d[a, 1])
+        n2 = d[a, 2] + alpha * (m2 - d[a, 2])
+        nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+        d_tmp[a, 0] = n0 / nn
+        d_tmp[a, 1] = n1 / nn
+        d_tmp[a, 2] = n2 / nn
+    for a in prange(n):
+        if not rot_free[a]:
+            continue
+        # rotation taking d to the filtered normal: axis d x d', angle asin |d x d'|
+        c0 = d[a, 1] * d_tmp[a, 2] - d[a, 2] * d_tmp[a, 1]
+        c1 = d[a, 2] * d_tmp[a, 0] - d[a, 0] * d_tmp[a, 2]
+        c2 = d[a, 0] * d_tmp[a, 1] - d[a, 1] * d_tmp[a, 0]
+        sn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
+        if sn < 1e-15:
+            continue
+        ang = math.asin(min(1.0, sn))
+        t0, t1, t2 = ang * c0 / sn, ang * c1 / sn, ang * c2 / sn
+        work[a] = tau[a, 0] * t0 + tau[a, 1] * t1 + tau[a, 2] * t2
+        Rn = rodrigues(t0, t1, t2) @ R[a]
+        R[a] = Rn
+        for k in range(3):
+            d[a, k] = Rn[k, 0] * N0[a, 0] + Rn[k, 1] * N0[a, 1] + Rn[k, 2] * N0[a, 2]
+
+
+@njit(cache=True)
+def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
+                       pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
+                       amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
+    """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
+    n = x.shape[0]
+    for a in range(n):
+        for k in range(3):
+            if trans_mode[a, k] == 1:  # fixed
+                reac_f[a, k] = -mass[a] * v_new[a, k] / dt
+                v_new[a, k] = 0.0
+        mode = rot_mode[a]
+        if mode == 0:
+            continue
+        if mode == 2:  # all rotations fixed
+            for k in range(3):
+                reac_m[a, k] = -inertia[a] * omega_new[a, k] / dt
+                omega_new[a, k] = 0.0
+        elif mode == 1:  # rotation about one or two axes fixed: Gram-Schmidt on {d, e1, e2}
+            b0 = np.empty((4, 3))
+            nb = 0
+            for j in range(-1, rot_naxes[a]):
+                e = np.empty(3)
+                if j < 0:
+                    e[:] = d[a]
+                elif rot_material[a, j]:
+                    e[:] = R[a] @ rot_axes[a, j]
+                else:
+                    e[:] = rot_axes[a, j]
+                for i in range(nb):
+                    e -= (e @ b0[i]) * b0[i]
+                ne = math.sqrt(e @ e)
+                if ne > 1e-10:
+                    b0[nb] = e / ne
+                    nb += 1
+            for k in range(3):
+                reac_m[a, k] = 0.0
+            for i in range(1, nb):
+                w = omega_new[a] @ b0[i]
+                for k in range(3):
+                    reac_m[a, k] -= inertia[a] * w * b0[i, k] / dt
+                    omega_new[a, k] -= w * b0[i, k]
+    for j in range(len(pt_p)):  # prescribed displacements
+        a = pt_p[j]
+        k = pt_c[j]
+        target = X[a, k] + pt_val[j] * amplitude(amp_kind, amp_ptr, amp_t, amp_v, pt_amp[j], t_next)
+        vc = (target - x[a, k]) / dt
+        reac_f[a, k] = mass[a] * (vc - v_new[a, k]) / dt
+        v_new[a, k] = vc
+    for j in range(len(pr_p)):  # prescribed rotations (total rotation vector, global axes)
+        a = pr_p[j]
+        s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, pr_amp[j], t_next)
+        Rt = rodrigues(s * pr_vec[j, 0], s * pr_vec[j, 1], s * pr_vec[j, 2])
+        ph0, ph1, ph2 = rotation_vector(Rt @ R[a].T)
+        for k, ph in enumerate((ph0, ph1, ph2)):
+            reac_m[a, k] = inertia[a] * (ph / dt - omega_new[a, k]) / dt
+            omega_new[a, k] = ph / dt
+
+
+@njit(cache=True)
+def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+            coef, khg, wk, dwk, w_self, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
+            mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
+            x, v, R, d, omega,
+            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes, rot_naxes, rot_material,
+            pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t, amp_v,
+            grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg, f_cons, tau,
+            f_ext, v_new, omega_new, d_tmp, work, reac_f, reac_m, acc):
+    """Advance the state by nsteps explicit central-difference steps; returns the new time.
+
+    On entry the force arrays hold the forces of the current state; on exit, those of the
+    new state. acc accumulates [external work (loads and supports), viscous dissipation,
+    damping dissipation, normal-filter dissipation, kinetic-damping removal, kinetic energy].
+    """
+    n = x.shape[0]
+    rot_free = rot_mode == 0
+    for _ in range(nsteps):
+        f_ext[:] = 0.0
+        for j in range(len(ld_p)):
+            s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
+            for k in range(3):
+                f_ext[ld_p[j], k] += s * ld_vec[j, k]
+        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v,
+                              omega, v_new, omega_new)
+        _apply_constraints(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
+                           pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec,
+                           pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f,
+                           reac_m)
+        # energy accounting with v_n = (v_{n-1/2} + v_{n+1/2})/2: exact for the kinetic energy
+        w_ext = 0.0
+        d_visc = 0.0
+        d_damp = 0.0
+        ke = 0.0
+        for a in range(n):
+            for k in range(3):
+                vm = 0.5 * (v[a, k] + v_new[a, k])
+                om = 0.5 * (omega[a, k] + omega_new[a, k])
+                w_ext += (f_ext[a, k] + reac_f[a, k]) * vm + reac_m[a, k] * om
+                d_visc -= f_visc[a, k] * vm
+                d_damp += damping * (mass[a] * v[a, k] * vm + inertia[a] * omega[a, k] * om)
+                ke += 0.5 * (mass[a] * v_new[a, k] ** 2 + inertia[a] * omega_new[a, k] ** 2)
+        acc[0] += dt * w_ext
+        acc[1] += dt * d_visc
+        acc[2] += dt * d_damp
+        if kinetic_damping and ke < acc[5]:
+            # dynamic relaxation with kinetic damping: past a peak, restart from rest
+            removed = 0.0
+            for a in range(n):
+                for k in range(3):
+                    if trans_mode[a, k] == 0:
+                        removed += 0.5 * mass[a] * v_new[a, k] ** 2
+                        v_new[a, k] = 0.0
+                if rot_free[a]:
+                    for k in range(3):
+                        removed += 0.5 * inertia[a] * omega_new[a, k] ** 2
+                        omega_new[a, k] = 0.0
+            acc[4] += removed
+            ke -= removed
+        acc[5] = ke
+        v[:] = v_new
+        omega[:] = omega_new
+        _update_configuration(dt, N0, x, v, omega, R, d)
+        if alpha_filter > 0.0:
+            _normal_filter(alpha_filter, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
+                           tau, work)
+            acc[3] += np.sum(work)
+        t += dt
+        internal_forces(x, v, d, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                        coef, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                        grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                        f_cons, tau)
+    return t

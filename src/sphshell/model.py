@@ -1,0 +1,206 @@
+"""The discrete model: particles, local frames, neighbours and corrected kernel gradients.
+
+Everything here is computed once, in the reference configuration (total Lagrangian, Sec. 2):
+
+* local orthonormal frames {t1, t2, n} of Eq. (13), t1 the preferred tangent projected on the
+  tangent plane;
+* the smoothing length h_a = h_factor * spacing_a;
+* symmetric neighbour lists (:mod:`sphshell.neighbours`);
+* the corrected (Randles-Libersky) gradient weights of Eqs. (4)-(5) in the tangent plane of each
+  particle: grad f_a = sum_b (f_b - f_a) G_ab, exact for fields linear in the tangent-plane
+  coordinates, at boundary particles too;
+* the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N,
+  and the map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
+  the local orthonormal ones (the C = F^-1 Q of Eq. 18).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .geometry import SurfaceGeometry
+from .kernel import cubic_spline_array, cubic_spline_derivative_array
+from .material import ElasticMaterial
+from .neighbours import NeighbourList, find_neighbours
+
+DEFAULT_H_FACTOR = 1.5  # smoothing length h = 1.5 x particle spacing (support radius 3 spacings)
+MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
+
+
+class ModelError(ValueError):
+    """A particle set that cannot be turned into a valid SPH shell model."""
+
+
+@dataclass
+class Model:
+    """Particles and everything precomputed in the reference configuration.
+
+    Arrays per particle (n) and per neighbour pair (npairs, CSR order of ``neighbours``).
+    """
+
+    positions: np.ndarray  # (n, 3) X
+    normals: np.ndarray  # (n, 3) N
+    frames: np.ndarray  # (n, 3, 3) rows t1, t2, n  (Eq. 13: Q = [t1; t2; n])
+    areas: np.ndarray  # (n,)
+    thickness: np.ndarray  # (n,)
+    material: ElasticMaterial
+    h: np.ndarray  # (n,) smoothing length
+    spacing: np.ndarray  # (n,)
+    neighbours: NeighbourList
+    grad_weights: np.ndarray  # (npairs, 2) G_ab, Eq. (4)
+    grad_weight_sums: np.ndarray  # (n, 2) sum_b G_ab
+    basis_ref: np.ndarray  # (n, 3, 2) A_alpha = grad X
+    normal_grad_ref: np.ndarray  # (n, 3, 2) D_alpha = grad N
+    to_local: np.ndarray  # (n, 2, 2) K = J^-1
+    metric_ref: np.ndarray  # (n, 2, 2) A_a . A_b
+    curvature_ref: np.ndarray  # (n, 2, 2) sym(A_a . D_b)
+    shear_ref: np.ndarray  # (n, 2) A_a . N
+    pair_coords: np.ndarray  # (npairs, 3) X_b - X_a in the basis [A1, A2, N] of a
+    pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
+    pair_kernel_slope: np.ndarray  # (npairs,) dW/dr (reference)
+    pair_distance: np.ndarray  # (npairs,)
+    cells: list = field(default_factory=list)
+    sets: dict = field(default_factory=dict)
+
+    @property
+    def n(self) -> int:
+        return len(self.positions)
+
+    @property
+    def mass(self) -> np.ndarray:
+        """Lumped particle mass rho t A."""
+        return self.material.rho * self.thickness * self.areas
+
+    @property
+    def rotary_inertia(self) -> np.ndarray:
+        """Rotary inertia about in-plane axes rho t^3/12 A (Reissner-Mindlin)."""
+        return self.material.rho * self.thickness ** 3 / 12.0 * self.areas
+
+    @property
+    def min_pair_distance(self) -> np.ndarray:
+        """Distance from each particle to its nearest neighbour."""
+        nb = self.neighbours
+        out = np.full(self.n, np.inf)
+        np.minimum.at(out, nb.owner, self.pair_distance)
+        return out
+
+
+def local_frames(normals: np.ndarray, tangents: np.ndarray | None = None) -> np.ndarray:
+    """Orthonormal frames {t1, t2, n} (Eq. 13) with t1 the tangent projected on the plane."""
+    n = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    if tangents is None:
+        tangents = np.zeros_like(n)
+    t1 = tangents - np.sum(tangents * n, axis=1, keepdims=True) * n
+    norm = np.linalg.norm(t1, axis=1)
+    bad = norm < 1e-8
+    if np.any(bad):  # fall back on the global axis least aligned with n
+        axes = np.eye(3)[np.argmin(np.abs(n[bad]), axis=1)]
+        t1[bad] = axes - np.sum(axes * n[bad], axis=1, keepdims=True) * n[bad]
+        norm[bad] = np.linalg.norm(t1[bad], axis=1)
+    t1 /= norm[:, None]
+    t2 = np.cross(n, t1)
+    return np.stack([t1, t2, n], axis=1)
+
+
+def corrected_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
+    """Randles-Libersky corrected gradient weights G_ab in each tangent plane (Eqs. 4-5).
+
+    Returns (G, eigmin): G (npairs, 2) and the smallest eigenvalue of the correction matrix
+    A_a = sum_b (xi_b - xi_a) (x) grad phi_ab of each particle (Eq. 5).
+    """
+    a, b = nb.owner, nb.idx
+    dX = positions[b] - positions[a]
+    r = np.linalg.norm(dX, axis=1)
+    xi = np.einsum("pk,pk->p", frames[a, 0], dX), np.einsum("pk,pk->p", frames[a, 1], dX)
+    xi = np.stack(xi, axis=1)
+    hab = 0.5 * (h[a] + h[b])
+    slope = cubic_spline_derivative_array(r, hab)
+    w = (-slope / r * areas[b])[:, None] * xi  # grad phi_ab in the tangent plane (Eq. 3)
+    A = np.zeros((len(positions), 2, 2))
+    np.add.at(A, a, xi[:, :, None] * w[:, None, :])  # Eq. (5): sum (xi_b - xi_a) (x) grad phi
+    eig = np.full(len(positions), 0.0)
+    has = np.diff(nb.ptr) > 0
+    eig[has] = np.linalg.eigvalsh(0.5 * (A[has] + np.transpose(A[has], (0, 2, 1))))[:, 0]
+    B = np.zeros_like(A)
+    ok = eig > 0
+    B[ok] = np.linalg.inv(A[ok])
+    G = np.einsum("pij,pj->pi", B[a], w)  # Eq. (4): grad Phi_ab = B grad phi_ab
+    return G, eig
+
+
+def _check_correction(eig, positions, nb, source):
+    bad = np.flatnonzero(eig < MIN_CORRECTION_EIGENVALUE)
+    if len(bad):
+        p = int(bad[0])
+        raise ModelError(
+            f"{source}: particle {p} at ({positions[p, 0]:.6g}, {positions[p, 1]:.6g}, "
+            f"{positions[p, 2]:.6g}) has {int(nb.counts[p])} neighbours and a singular or "
+            f"ill-conditioned gradient correction matrix (smallest eigenvalue {eig[p]:.3g}, "
+            f"needs >= {MIN_CORRECTION_EIGENVALUE}); {len(bad)} particle(s) affected. "
+            f"Increase h_factor or refine the particle set so that each particle has "
+            f"neighbours in two directions of its tangent plane.")
+
+
+def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
+                      tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
+                      cells=None, sets=None, source: str = "model") -> Model:
+    """Build a model from plain arrays: any particle set on a mid-surface.
+
+    positions (n, 3), normals (n, 3), areas (n,), thickness scalar or (n,). ``spacing``
+    defaults to sqrt(area) of each particle; h = h_factor * spacing.
+    """
+    X = np.ascontiguousarray(positions, dtype=np.float64)
+    n = len(X)
+    if X.ndim != 2 or X.shape[1] != 3 or n < 3:
+        raise ModelError(f"{source}: positions must be an (n, 3) array with n >= 3")
+    areas = np.ascontiguousarray(areas, dtype=np.float64)
+    if areas.shape != (n,) or np.any(~(areas > 0)):
+        bad = int(np.flatnonzero(~(areas > 0))[0]) if areas.shape == (n,) else 0
+        raise ModelError(f"{source}: every particle needs a positive area (particle {bad})")
+    t = np.ascontiguousarray(np.broadcast_to(np.asarray(thickness, float), (n,)))
+    if np.any(~(t > 0)):
+        raise ModelError(f"{source}: thickness must be > 0")
+    frames = local_frames(np.asarray(normals, float), tangents)
+    Nrm = np.ascontiguousarray(frames[:, 2])
+    if spacing is None:
+        spacing = np.sqrt(areas)
+    spacing = np.ascontiguousarray(np.broadcast_to(np.asarray(spacing, float), (n,)))
+    h = h_factor * spacing
+    nb = find_neighbours(X, h)
+    G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
+    _check_correction(eig, X, nb, source)
+    a, b = nb.owner, nb.idx
+    dX = X[b] - X[a]
+    grad_X = np.zeros((n, 3, 2))
+    np.add.at(grad_X, a, dX[:, :, None] * G[:, None, :])
+    grad_N = np.zeros((n, 3, 2))
+    np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * G[:, None, :])
+    J = np.einsum("nik,nkj->nij", frames[:, :2, :], grad_X)  # J = [t1 t2]^T [A1 A2]
+    if np.any(np.abs(np.linalg.det(J)) < 1e-6):
+        p = int(np.argmin(np.abs(np.linalg.det(J))))
+        raise ModelError(f"{source}: degenerate reference tangent basis at particle {p}")
+    K = np.linalg.inv(J)
+    metric = np.einsum("nka,nkb->nab", grad_X, grad_X)
+    AD = np.einsum("nka,nkb->nab", grad_X, grad_N)
+    curv = 0.5 * (AD + np.transpose(AD, (0, 2, 1)))
+    shear = np.einsum("nka,nk->na", grad_X, Nrm)
+    basis3 = np.concatenate([grad_X, Nrm[:, :, None]], axis=2)  # [A1 A2 N]
+    coords = np.linalg.solve(basis3[a], dX[:, :, None])[:, :, 0]
+    r = np.linalg.norm(dX, axis=1)
+    hab = 0.5 * (h[a] + h[b])
+    gsum = np.zeros((n, 2))
+    np.add.at(gsum, a, G)
+    return Model(X, Nrm, frames, areas, t, material, h, spacing, nb, G, gsum, grad_X, grad_N,
+                 K, metric, curv, shear, coords, cubic_spline_array(r, hab),
+                 cubic_spline_derivative_array(r, hab), r, cells or [], dict(sets or {}))
+
+
+def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
+                        h_factor: float = DEFAULT_H_FACTOR, source: str = "model") -> Model:
+    """Build a model from a generator's or a mesh's :class:`SurfaceGeometry`."""
+    return model_from_arrays(geometry.positions, geometry.normals, geometry.areas, thickness,
+                             material, tangents=geometry.tangents, spacing=geometry.spacing,
+                             h_factor=h_factor, cells=geometry.cells, sets=geometry.sets,
+                             source=source)

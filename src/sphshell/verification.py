@@ -1,0 +1,551 @@
+"""Analytic and semi-analytic reference solutions used to verify the SPH shell solver.
+
+Every value is computed from its formula (no tables of reference numbers). Units are consistent
+and chosen by the caller (the examples use mm, N, MPa).
+
+Contents
+--------
+- Columns: Euler load of a clamped-clamped column, Engesser and Haringx shear corrections,
+  the clamped-clamped elastica (load and mid-span deflection versus end shortening).
+- Semicircular clamped arch under a crown point load: symmetric equilibrium path and limit
+  point of the geometrically exact (Reissner) planar beam, solved by shooting.
+- Timoshenko cantilever tip deflection, plate buckling stress.
+- Detection of a critical load on a load / end-shortening curve (bilinear intersection).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+from scipy.special import ellipe, ellipk, ellipkm1
+
+__all__ = [
+    "euler_critical_load_clamped",
+    "timoshenko_critical_load",
+    "haringx_critical_load",
+    "clamped_elastica_load_ratio",
+    "clamped_elastica_midspan_deflection",
+    "semicircular_arch_path",
+    "semicircular_arch_limit_load",
+    "cantilever_tip_deflection",
+    "plate_buckling_stress",
+    "critical_load_bilinear",
+]
+
+
+# ----------------------------------------------------------------------------------------------
+# Columns
+# ----------------------------------------------------------------------------------------------
+
+
+def euler_critical_load_clamped(E, I, L):
+    """Euler buckling load of a column clamped at both ends.
+
+    Parameters
+    ----------
+    E, I, L : float or array_like
+        Young's modulus, second moment of area, length.
+
+    Returns
+    -------
+    float or ndarray
+        ``4 pi^2 E I / L^2``.
+    """
+    # Timoshenko & Gere, Theory of Elastic Stability, Ch. 2 (clamped ends: effective length L/2)
+    return 4.0 * np.pi**2 * E * I / L**2
+
+
+def timoshenko_critical_load(P_euler, kGA):
+    """Critical load with the Engesser shear correction.
+
+    Parameters
+    ----------
+    P_euler : float or array_like
+        Euler load of the shear-rigid column (same end conditions).
+    kGA : float or array_like
+        Shear stiffness (shear correction factor times G A); ``np.inf`` gives ``P_euler``.
+
+    Returns
+    -------
+    float or ndarray
+        ``P_e / (1 + P_e / kGA)``.
+    """
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 2.17 (Engesser, shear on the normal)
+    return P_euler / (1.0 + P_euler / kGA)
+
+
+def haringx_critical_load(P_euler, kGA):
+    """Critical load with the Haringx shear correction.
+
+    Parameters
+    ----------
+    P_euler : float or array_like
+        Euler load of the shear-rigid column.
+    kGA : float or array_like
+        Shear stiffness; ``np.inf`` gives ``P_euler``.
+
+    Returns
+    -------
+    float or ndarray
+        The root of ``P (1 + P / kGA) = P_e``, i.e. ``kGA (sqrt(1 + 4 P_e / kGA) - 1) / 2``.
+        Always between the Engesser load and ``P_e``.
+    """
+    P_euler = np.asarray(P_euler, dtype=float)
+    r = P_euler / np.asarray(kGA, dtype=float)
+    # Haringx (1948), Philips Res. Rep. 3; Bazant & Cedolin, Stability of Structures, Sec. 1.7
+    # written as P_e * 2 / (1 + sqrt(1 + 4 r)) to stay exact when kGA -> inf (r -> 0)
+    out = 2.0 * P_euler / (1.0 + np.sqrt(1.0 + 4.0 * r))
+    return out[()] if out.ndim == 0 else out
+
+
+def _elastica_shortening_ratio(m, p):
+    """``Delta / L = 2 (1 - E(k)/K(k))`` of the elastica, with ``m = k^2`` and ``p = 1 - m``."""
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 2.7 (end shortening of the elastica)
+    # ellipkm1(p) = K(1 - p) keeps K accurate when m -> 1 (p is passed exactly)
+    return 2.0 * (1.0 - ellipe(m) / ellipkm1(p))
+
+
+def _clamped_elastica_parameter(delta_over_L):
+    """Parameter ``m = k^2`` of the clamped elastica with end shortening ``delta_over_L``.
+
+    Vectorised bisection (monotone, always bracketed): on ``m in [0, 1/2]`` for small shortening
+    and on ``log(1 - m)`` for large shortening (``m`` close to 1, where ``1 - m`` must be kept
+    exactly). Returns ``(m, 1 - m)``.
+    """
+    d = np.atleast_1d(np.asarray(delta_over_L, dtype=float))
+    if np.any(d < 0.0) or np.any(d >= 2.0) or not np.all(np.isfinite(d)):
+        raise ValueError("delta_over_L must lie in [0, 2) (2 is the limit k -> 1)")
+    m = np.zeros_like(d)
+    p = np.ones_like(d)
+    d_half = _elastica_shortening_ratio(0.5, 0.5)
+    small = (d > 0.0) & (d <= d_half)
+    large = d > d_half
+    if np.any(small):
+        lo = np.zeros(small.sum())
+        hi = np.full(small.sum(), 0.5)
+        ds = d[small]
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            up = _elastica_shortening_ratio(mid, 1.0 - mid) < ds
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+        m[small] = 0.5 * (lo + hi)
+        p[small] = 1.0 - m[small]
+    if np.any(large):
+        # 1 - m = exp(t); t = log(1e-300) covers d up to about 1.995
+        lo = np.full(large.sum(), np.log(1e-300))
+        hi = np.full(large.sum(), np.log(0.5))
+        dl = d[large]
+        if np.any(_elastica_shortening_ratio(1.0 - np.exp(lo), np.exp(lo)) < dl):
+            raise ValueError("delta_over_L too close to 2 to be resolved in double precision")
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            pm = np.exp(mid)
+            up = _elastica_shortening_ratio(1.0 - pm, pm) > dl  # d decreases as t increases
+            lo = np.where(up, mid, lo)
+            hi = np.where(up, hi, mid)
+        p[large] = np.exp(0.5 * (lo + hi))
+        m[large] = 1.0 - p[large]
+    return m, p
+
+
+def _shape_like(x, values):
+    return values[0] if np.ndim(x) == 0 else values.reshape(np.shape(x))
+
+
+def clamped_elastica_load_ratio(delta_over_L):
+    """Load ratio ``P / P_cr`` of the clamped-clamped elastica versus end shortening.
+
+    Inextensible, shear-rigid column; ``P_cr = 4 pi^2 EI / L^2``.
+
+    Parameters
+    ----------
+    delta_over_L : float or array_like
+        End shortening over length, in ``[0, 2)``.
+
+    Returns
+    -------
+    float or ndarray
+        ``(2 K(k) / pi)^2`` with ``k`` solving ``Delta / L = 2 (1 - E(k) / K(k))``; 1 at zero
+        shortening, ``1 + Delta/(2L) + 9/32 (Delta/L)^2 + ...`` for small shortening.
+
+    Notes
+    -----
+    The clamped column of length L is one full wave of the elastica (four quarter waves of arc
+    length K/alpha, alpha^2 = P/EI), so P = 16 K^2 EI / L^2. ``scipy.special.ellipk`` and
+    ``ellipe`` take the parameter ``m = k^2``.
+    """
+    m, p = _clamped_elastica_parameter(delta_over_L)
+    K = np.where(m > 0.5, ellipkm1(p), ellipk(m))
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 2.7: P = 4 K^2 EI / l^2 per half wave
+    ratio = (2.0 * K / np.pi) ** 2
+    return _shape_like(delta_over_L, ratio)
+
+
+def clamped_elastica_midspan_deflection(delta_over_L):
+    """Mid-span lateral deflection over length ``w / L`` of the clamped-clamped elastica.
+
+    Parameters
+    ----------
+    delta_over_L : float or array_like
+        End shortening over length, in ``[0, 2)``.
+
+    Returns
+    -------
+    float or ndarray
+        ``k / K(k)`` (``~ 2 sqrt(Delta/L) / pi`` for small shortening).
+
+    Notes
+    -----
+    With sin(theta/2) = k sn(alpha s), the lateral coordinate is y = -(2k/alpha) cn(alpha s)
+    + const. The clamped ends (theta = 0) are troughs at alpha s = 0 and 4K, mid-span is the
+    crest at alpha s = 2K, so w = 4 k / alpha = k L / K with L = 4 K / alpha. Checked in the
+    tests against a direct integration of the elastica ODE.
+    """
+    m, p = _clamped_elastica_parameter(delta_over_L)
+    K = np.where(m > 0.5, ellipkm1(p), ellipk(m))
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 2.7 (deflection 2k/alpha per half wave)
+    w = np.sqrt(m) / K
+    return _shape_like(delta_over_L, w)
+
+
+# ----------------------------------------------------------------------------------------------
+# Semicircular clamped arch under a crown point load (Reissner planar beam, shooting)
+# ----------------------------------------------------------------------------------------------
+
+
+def _arch_rhs(z, h, p, a, b):
+    """Dimensionless Reissner equations of the half arch and their variational equations.
+
+    State ``z`` (16, ...): ``x, y, phi, m`` then the derivatives of these four with respect to
+    the unknowns ``(p, h, m0)`` stored row-major as ``dz[i] / du[j]`` at ``4 + 3 i + j``.
+    """
+    x, y, phi, m = z[0], z[1], z[2], z[3]
+    S = z[4:].reshape((4, 3) + np.shape(x))
+    nx, ny = -h, -0.5 * p  # internal force (by the crown side on the support side), constant
+    c, s = np.cos(phi), np.sin(phi)
+    N = nx * c + ny * s  # axial force (tension positive)
+    Q = -nx * s + ny * c  # transverse shear force
+    # Reissner (1972), ZAMP 23, 795: x' = (1 + eps) cos(phi) - gamma sin(phi), eps = N/EA, ...
+    xp = (1.0 + a * N) * c - b * Q * s
+    yp = (1.0 + a * N) * s + b * Q * c
+    php = m - 1.0  # M = EI (phi' - phi0'), phi0' = -1/R  (dimensionless m = M R / EI)
+    mp = -(xp * ny - yp * nx)  # moment balance m' + r' x n = 0
+    # partial derivatives with respect to phi and the force components
+    xp_phi = (a - b) * Q * c - (1.0 + (a - b) * N) * s
+    yp_phi = (a - b) * Q * s + (1.0 + (a - b) * N) * c
+    xp_nx, yp_nx = a * c * c + b * s * s, (a - b) * s * c
+    xp_ny, yp_ny = (a - b) * s * c, a * s * s + b * c * c
+    mp_phi = -(xp_phi * ny - yp_phi * nx)
+    mp_nx = -(xp_nx * ny - yp_nx * nx - yp)
+    mp_ny = -(xp_ny * ny + xp - yp_ny * nx)
+    # d(nx, ny)/d(p, h, m0) = (0, -1, 0), (-1/2, 0, 0)
+    zero = 0.0 * x
+    dnx = (zero, zero - 1.0, zero)
+    dny = (zero - 0.5, zero, zero)
+    dS = np.empty_like(S)
+    for j in range(3):
+        dphi, dm = S[2, j], S[3, j]
+        dS[0, j] = xp_phi * dphi + xp_nx * dnx[j] + xp_ny * dny[j]
+        dS[1, j] = yp_phi * dphi + yp_nx * dnx[j] + yp_ny * dny[j]
+        dS[2, j] = dm
+        dS[3, j] = mp_phi * dphi + mp_nx * dnx[j] + mp_ny * dny[j]
+    head = np.stack([xp, yp, php, mp])
+    return np.concatenate([head, dS.reshape((12,) + np.shape(x))])
+
+
+def _arch_shoot(u, v, a, b, n_steps, rtol):
+    """Integrate from the crown to the support; return residual (3,) and Jacobian (3, 3)."""
+    p, h, m0 = u
+    z0 = np.zeros(16)
+    z0[1] = 1.0 - v  # crown: x = 0, y = 1 - v, phi = 0, m = m0
+    z0[3] = m0
+    z0[4 + 3 * 3 + 2] = 1.0  # d m / d m0 = 1
+    s0, s1 = 0.5 * np.pi, 0.0
+    if n_steps is None:
+        sol = solve_ivp(lambda s, z: _arch_rhs(z, h, p, a, b), (s0, s1), z0,
+                        method="DOP853", rtol=rtol, atol=rtol * 1e-2)
+        if not sol.success:
+            raise RuntimeError(f"arch integration failed: {sol.message}")
+        z = sol.y[:, -1]
+    else:
+        # classical fourth-order Runge-Kutta with n_steps equal steps (convergence studies)
+        ds = (s1 - s0) / int(n_steps)
+        z = z0
+        for _ in range(int(n_steps)):
+            k1 = _arch_rhs(z, h, p, a, b)
+            k2 = _arch_rhs(z + 0.5 * ds * k1, h, p, a, b)
+            k3 = _arch_rhs(z + 0.5 * ds * k2, h, p, a, b)
+            k4 = _arch_rhs(z + ds * k3, h, p, a, b)
+            z = z + ds / 6.0 * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    # support (clamped): x = -1, y = 0, phi = pi/2
+    res = np.array([z[0] + 1.0, z[1], z[2] - 0.5 * np.pi])
+    jac = z[4:].reshape(4, 3)[:3]
+    return res, jac
+
+
+def _arch_solve(u0, v, a, b, n_steps, rtol, tol=1e-11, maxiter=30):
+    """Newton iteration on the shooting residual; returns the unknowns and the Jacobian."""
+    u = np.array(u0, dtype=float)
+    res, jac = _arch_shoot(u, v, a, b, n_steps, rtol)
+    for _ in range(maxiter):
+        du = np.linalg.solve(jac, -res)
+        # backtracking on the residual norm (the predictor is usually close enough for t = 1)
+        t, r0 = 1.0, np.linalg.norm(res)
+        while True:
+            res_t, jac_t = _arch_shoot(u + t * du, v, a, b, n_steps, rtol)
+            if np.linalg.norm(res_t) < r0 or t < 1e-3:
+                break
+            t *= 0.5
+        u, res, jac = u + t * du, res_t, jac_t
+        if np.linalg.norm(t * du) <= tol * (1.0 + np.linalg.norm(u)) and np.linalg.norm(res) < 1e-9:
+            return u, jac
+    raise RuntimeError(f"arch shooting did not converge at crown displacement {v} R")
+
+
+def _arch_parameters(R, EI, EA, kGA):
+    a = 0.0 if EA is None else EI / (EA * R**2)  # extensibility EI/(EA R^2)
+    b = 0.0 if kGA is None else EI / (kGA * R**2)  # shear flexibility EI/(kGA R^2)
+    return a, b
+
+
+def _arch_dp_dv(jac):
+    # residual depends on v only through y(0) = 1 - v + ..., so dr/dv = (0, -1, 0)
+    return np.linalg.solve(jac, np.array([0.0, 1.0, 0.0]))
+
+
+def semicircular_arch_path(R, EI, EA=None, kGA=None, n=81, v_max=None, n_steps=None,
+                           rtol=1e-11, return_all=False):
+    """Symmetric equilibrium path of a clamped semicircular arch under a crown point load.
+
+    Planar geometrically exact (Reissner) beam. The mid-surface is a half circle of radius R,
+    both ends are clamped at the ends of the diameter, the load P at the crown points towards
+    the centre. The path is traced in displacement control (crown displacement prescribed), so
+    it passes the limit point.
+
+    Parameters
+    ----------
+    R : float
+        Mid-surface radius.
+    EI : float
+        Bending stiffness.
+    EA, kGA : float, optional
+        Axial and shear stiffness; ``None`` means inextensible / shear rigid.
+    n : int
+        Number of points on the path, equally spaced in crown displacement from 0 to ``v_max``.
+    v_max : float, optional
+        Largest crown displacement; default ``0.8 R`` (the inextensible limit point is near
+        ``0.48 R``).
+    n_steps : int, optional
+        ``None``: adaptive DOP853 (``solve_ivp``, tolerance ``rtol``); an integer: classical
+        RK4 with that many equal steps on the half arch (for convergence studies).
+    rtol : float
+        Relative tolerance of the adaptive integration.
+    return_all : bool
+        Also return the crown thrust H and the crown moment M0.
+
+    Returns
+    -------
+    crown_displacement, load : ndarray
+        Crown displacement (towards the centre) and load P; with ``return_all`` also ``H, M0``.
+
+    Notes
+    -----
+    By symmetry only the half arch 0 <= s <= pi R / 2 is modelled (s from the support). With
+    the reference shape x0 = -R cos(s/R), y0 = R sin(s/R) and tangent angle phi (phi0 = pi/2 -
+    s/R), the Reissner equations are ::
+
+        x' = (1 + eps) cos(phi) - gamma sin(phi),   y' = (1 + eps) sin(phi) + gamma cos(phi),
+        phi' = M / EI - 1 / R,                      M' = -(x' n_y - y' n_x),
+        eps = N / EA,  gamma = Q / kGA,  N = n . t,  Q = n . n_perp,
+
+    where the internal force n = (-H, -P/2) is constant (no distributed load): half of the
+    crown load and the horizontal thrust H from the other half.
+    Unknowns: P, H and the crown moment M0. Boundary conditions: at the crown x = 0, phi = 0,
+    y = R - v (prescribed crown displacement v), M = M0 (start of the integration); at the
+    clamped support x = -R, y = 0, phi = pi/2 (the three shooting equations, solved by Newton
+    with the Jacobian from the variational equations).
+    """
+    a, b = _arch_parameters(R, EI, EA, kGA)
+    vs = np.linspace(0.0, 0.8 if v_max is None else v_max / R, int(n))
+    u, u_prev, v_prev = np.zeros(3), None, None
+    out = np.zeros((len(vs), 3))
+    for i, v in enumerate(vs):
+        if i == 0:
+            guess = np.zeros(3)
+        elif u_prev is None:
+            guess = u + (v - vs[i - 1]) * _arch_dp_dv(jac)
+        else:  # secant predictor
+            guess = u + (u - u_prev) * (v - vs[i - 1]) / (vs[i - 1] - v_prev)
+        u_new, jac = _arch_solve(guess, v, a, b, n_steps, rtol)
+        if i > 0:
+            u_prev, v_prev = u, vs[i - 1]
+        u = u_new
+        out[i] = u
+    scale = EI / R**2  # p = P R^2 / EI, h = H R^2 / EI, m0 = M0 R / EI
+    disp, load = vs * R, out[:, 0] * scale
+    if return_all:
+        return disp, load, out[:, 1] * scale, out[:, 2] * EI / R
+    return disp, load
+
+
+def semicircular_arch_limit_load(R, EI, EA=None, kGA=None, n_steps=None, rtol=1e-11):
+    """Limit point of the symmetric path of the clamped semicircular arch (crown point load).
+
+    Same model, unknowns and boundary conditions as :func:`semicircular_arch_path`.
+
+    Parameters
+    ----------
+    R, EI : float
+        Radius and bending stiffness.
+    EA, kGA : float, optional
+        Axial and shear stiffness; ``None`` means inextensible / shear rigid.
+    n_steps, rtol : optional
+        Integration control, see :func:`semicircular_arch_path`.
+
+    Returns
+    -------
+    P_limit, crown_displacement_at_limit : float
+
+    Notes
+    -----
+    The path is marched in steps of 0.02 R until dP/dv changes sign; the limit point dP/dv = 0 is
+    then located by Brent's method, with dP/dv from the implicit function theorem on the
+    shooting equations. Only the symmetric path is followed: an asymmetric bifurcation, if it
+    comes first, is not detected.
+    """
+    a, b = _arch_parameters(R, EI, EA, kGA)
+    dv = 0.02
+    u, jac = np.zeros(3), _arch_shoot(np.zeros(3), 0.0, a, b, n_steps, rtol)[1]
+    v, slope = 0.0, _arch_dp_dv(jac)
+    cache = {}
+
+    def slope_at(vq, guess):
+        uq, jq = _arch_solve(guess, vq, a, b, n_steps, rtol)
+        cache[vq] = uq
+        return _arch_dp_dv(jq)
+
+    while True:
+        v_new = v + dv
+        if v_new > 1.0:
+            raise RuntimeError("no limit point found for crown displacements up to R")
+        slope_new = slope_at(v_new, u + dv * slope)
+        u_new = cache[v_new]
+        if slope_new[0] <= 0.0:
+            break
+        u, v, slope = u_new, v_new, slope_new
+    u_lo = u.copy()
+    v_lim = brentq(lambda vq: slope_at(vq, u_lo + (vq - v) * slope)[0], v, v_new,
+                   xtol=1e-13, rtol=4 * np.finfo(float).eps)
+    u_lim = cache.get(v_lim)
+    if u_lim is None:
+        u_lim = _arch_solve(u_lo + (v_lim - v) * slope, v_lim, a, b, n_steps, rtol)[0]
+    return u_lim[0] * EI / R**2, v_lim * R
+
+
+# ----------------------------------------------------------------------------------------------
+# Beams and plates
+# ----------------------------------------------------------------------------------------------
+
+
+def cantilever_tip_deflection(P, L, E, I, kGA=None):
+    """Tip deflection of a cantilever under a tip load (Timoshenko beam, small deflection).
+
+    Parameters
+    ----------
+    P, L, E, I : float or array_like
+        Tip load, length, Young's modulus, second moment of area.
+    kGA : float, optional
+        Shear stiffness; ``None`` gives the Euler-Bernoulli value.
+
+    Returns
+    -------
+    float or ndarray
+        ``P L^3 / (3 E I) + P L / kGA``.
+    """
+    # Timoshenko & Gere, Mechanics of Materials (cantilever bending + shear deflection P L / kGA)
+    w = P * L**3 / (3.0 * E * I)
+    return w if kGA is None else w + P * L / kGA
+
+
+def plate_buckling_stress(k, E, nu, t, b):
+    """Critical stress of a simply supported plate under uniaxial compression.
+
+    Parameters
+    ----------
+    k : float or array_like
+        Buckling coefficient (4 for a long plate, ``(m b/a + a/(m b))^2`` in general).
+    E, nu : float
+        Young's modulus and Poisson's ratio.
+    t, b : float
+        Thickness and loaded width.
+
+    Returns
+    -------
+    float or ndarray
+        ``k pi^2 D / (b^2 t)`` with ``D = E t^3 / (12 (1 - nu^2))``.
+    """
+    D = E * t**3 / (12.0 * (1.0 - nu**2))  # flexural rigidity of the plate
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 9.2 (sigma_cr = k pi^2 D / (b^2 t))
+    return k * np.pi**2 * D / (b**2 * t)
+
+
+# ----------------------------------------------------------------------------------------------
+# Critical load from a load / end-shortening curve
+# ----------------------------------------------------------------------------------------------
+
+
+def critical_load_bilinear(displacement, load, post_range=None, pre_fraction=0.5,
+                           post_factors=(3.0, 6.0)):
+    """Critical load from the intersection of pre- and post-buckling straight lines.
+
+    Parameters
+    ----------
+    displacement, load : array_like
+        Load / end-shortening curve, ordered along the loading, starting near the origin.
+    post_range : (float, float), optional
+        Displacement window ``[a, b]`` of the early post-buckling branch. Default:
+        ``post_factors`` times the knee displacement ``Delta_knee = P_max / k_0``, where
+        ``k_0`` is the pre-buckling slope (the displacement at which the pre-buckling line
+        reaches the maximum load), i.e. ``[3, 6] Delta_knee``.
+    pre_fraction : float
+        The pre-buckling line passes through the origin and is fitted (least squares) on the
+        first points of the curve, up to the first one whose load reaches
+        ``pre_fraction * P_max``.
+    post_factors : (float, float)
+        Multiples of ``Delta_knee`` for the default window.
+
+    Returns
+    -------
+    P_c, Delta_c : float
+        Load and displacement at the intersection of the two lines.
+
+    Notes
+    -----
+    With an imperfection the knee is rounded and the load only approaches P_cr slowly
+    (P ~ P_cr (1 - w0/w) for a mode-affine imperfection w0), so the estimate is biased low, the
+    more so the larger the imperfection and the closer the window is to the knee. On the
+    synthetic clamped column of the tests (slenderness 173) the bias with the default window
+    is below 0.1 % without imperfection and a few per cent for w0 = L/1000; a window farther
+    out reduces it as long as the post-buckling branch stays nearly straight.
+    """
+    d = np.asarray(displacement, dtype=float)
+    P = np.asarray(load, dtype=float)
+    P_max = np.max(P)
+    above = np.nonzero(P >= pre_fraction * P_max)[0]
+    n_pre = above[0] if above.size else len(P)
+    dp, Pp = d[:n_pre], P[:n_pre]
+    keep = dp != 0.0
+    if np.count_nonzero(keep) < 1:
+        raise ValueError("no pre-buckling points below pre_fraction * P_max")
+    k0 = np.dot(dp[keep], Pp[keep]) / np.dot(dp[keep], dp[keep])  # least squares, P = k0 d
+    if post_range is None:
+        d_knee = P_max / k0
+        post_range = (post_factors[0] * d_knee, post_factors[1] * d_knee)
+    sel = (d >= post_range[0]) & (d <= post_range[1])
+    if np.count_nonzero(sel) < 2:
+        raise ValueError(f"fewer than 2 points in the post-buckling window {post_range}")
+    k1, c1 = np.polyfit(d[sel], P[sel], 1)  # P = k1 d + c1
+    delta_c = c1 / (k0 - k1)
+    return float(k0 * delta_c), float(delta_c)

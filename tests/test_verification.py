@@ -1,0 +1,276 @@
+"""Checks of the reference solutions in sphshell.verification against independent facts."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad, solve_ivp
+from scipy.optimize import brentq
+
+from sphshell.verification import (
+    cantilever_tip_deflection,
+    clamped_elastica_load_ratio,
+    clamped_elastica_midspan_deflection,
+    critical_load_bilinear,
+    euler_critical_load_clamped,
+    haringx_critical_load,
+    plate_buckling_stress,
+    semicircular_arch_limit_load,
+    semicircular_arch_path,
+    timoshenko_critical_load,
+)
+
+# rectangular section used by the arch benchmark (mm, N, MPa)
+E, NU, H_SEC, K_SHEAR, R_ARCH = 210000.0, 0.3, 5.0, 5.0 / 6.0, 100.0
+
+
+def section(b, h=H_SEC):
+    I, A = b * h**3 / 12.0, b * h
+    G = E / (2.0 * (1.0 + NU))
+    return E * I, E * A, K_SHEAR * G * A
+
+
+# ---------------------------------------------------------------------------------------------
+# columns
+# ---------------------------------------------------------------------------------------------
+
+
+def test_euler_clamped_is_pinned_load_of_half_length():
+    E_, I, L = 2.0e5, 1.0e3, 500.0
+    assert euler_critical_load_clamped(E_, I, L) == pytest.approx(np.pi**2 * E_ * I / (L / 2) ** 2)
+
+
+def test_shear_corrections_limits():
+    Pe = 1000.0
+    assert timoshenko_critical_load(Pe, np.inf) == pytest.approx(Pe)
+    assert haringx_critical_load(Pe, np.inf) == pytest.approx(Pe)
+    assert timoshenko_critical_load(Pe, Pe) == pytest.approx(Pe / 2)
+    # very soft in shear: Engesser -> kGA, Haringx -> sqrt(Pe kGA)
+    kGA = 1e-6 * Pe
+    assert timoshenko_critical_load(Pe, kGA) == pytest.approx(kGA, rel=1e-5)
+    assert haringx_critical_load(Pe, kGA) == pytest.approx(np.sqrt(Pe * kGA), rel=1e-2)
+    # stiff in shear: both ~ Pe (1 - Pe/kGA)
+    kGA = 1e4 * Pe
+    for f in (timoshenko_critical_load, haringx_critical_load):
+        assert f(Pe, kGA) == pytest.approx(Pe * (1 - 1e-4), rel=1e-7)
+    kGA = np.logspace(-2, 2, 9) * Pe
+    Pt, Ph = timoshenko_critical_load(Pe, kGA), haringx_critical_load(Pe, kGA)
+    assert np.all(Pt < Ph) and np.all(Ph < Pe)
+    assert np.allclose(Ph * (1 + Ph / kGA), Pe)
+
+
+def test_clamped_elastica_reference_value():
+    # Delta/L = 0.3 -> P/Pcr = 1.1807
+    assert round(float(clamped_elastica_load_ratio(0.3)), 4) == 1.1807
+    assert clamped_elastica_load_ratio(0.0) == 1.0
+
+
+def test_clamped_elastica_small_shortening_expansion():
+    d = np.array([1e-4, 1e-3, 1e-2])
+    ratio = clamped_elastica_load_ratio(d)
+    assert ratio.shape == d.shape
+    # P/Pcr = 1 + d/2 + 9/32 d^2 + O(d^3)  (series of K and E, Abramowitz & Stegun 17.3)
+    assert np.allclose(ratio, 1 + d / 2, rtol=0, atol=0.3 * d**2)
+    assert np.allclose((ratio - 1 - d / 2) / d**2, 9 / 32, atol=0.02)
+    w = clamped_elastica_midspan_deflection(d)
+    assert np.allclose(w, 2 * np.sqrt(d) / np.pi, rtol=d)
+
+
+def test_clamped_elastica_monotone_and_large_shortening():
+    d = np.linspace(0, 1.99, 400)
+    ratio = clamped_elastica_load_ratio(d)
+    assert np.all(np.diff(ratio) > 0)
+    assert np.all(np.isfinite(ratio))
+    with pytest.raises(ValueError):
+        clamped_elastica_load_ratio(2.0)
+
+
+@pytest.mark.parametrize("d", [0.05, 0.3, 1.0])
+def test_clamped_elastica_against_ode(d):
+    """Integrate EI theta'' + P sin(theta) = 0 with theta(0) = 0, shoot theta'(0) so that the
+    column closes one full wave (theta back to 0 after its negative lobe) at s = L = 1."""
+    alpha = 2 * np.pi * np.sqrt(clamped_elastica_load_ratio(d))  # P = ratio 4 pi^2 EI/L^2
+
+    def rhs(s, z):
+        th, dth, x, y = z
+        return [dth, -alpha**2 * np.sin(th), np.cos(th), np.sin(th)]
+
+    def wave_end(s, z):
+        return z[0]
+
+    wave_end.direction = 1.0  # theta crossing 0 upwards closes the wave
+
+    def wavelength(c):
+        sol = solve_ivp(rhs, (0, 10.0), [0, c, 0, 0], events=wave_end, method="DOP853",
+                        rtol=1e-11, atol=1e-12)
+        t = sol.t_events[0]
+        return t[t > 1e-9][0]  # the start point s = 0 is reported as an event too
+
+    c = brentq(lambda c: wavelength(c) - 1.0, 1e-3 * alpha, 2 * alpha * (1 - 1e-9), xtol=1e-13)
+    sol = solve_ivp(rhs, (0, 1.0), [0, c, 0, 0], dense_output=True, method="DOP853",
+                    rtol=1e-11, atol=1e-12)
+    x_end, y_end = sol.y[2, -1], sol.y[3, -1]
+    assert y_end == pytest.approx(0.0, abs=1e-8)
+    assert 1 - x_end == pytest.approx(d, rel=1e-7)  # end shortening
+    w = sol.sol(0.5)[3]  # mid-span lateral deflection
+    assert abs(w) == pytest.approx(clamped_elastica_midspan_deflection(d), rel=1e-7)
+
+
+# ---------------------------------------------------------------------------------------------
+# semicircular arch
+# ---------------------------------------------------------------------------------------------
+
+
+def linear_arch_stiffness(a, b):
+    """Crown stiffness K R^3 / EI of the clamped semicircular arch by Castigliano (linear theory,
+    complementary energy with bending, axial and shear terms; a = EI/(EA R^2), b = EI/(kGA R^2)).
+    Half arch, angle psi from the crown: M = M0 + H R (1 - cos) - P R sin / 2,
+    N = -H cos - P sin / 2, Q = H sin - P cos / 2."""
+    # generalised forces (M0, H, P) -> (M, N, Q) coefficients
+    def coef(psi):
+        c, s = np.cos(psi), np.sin(psi)
+        return np.array([[1, 1 - c, -s / 2], [0, -c, -s / 2], [0, s, -c / 2]])
+
+    flex = np.diag([1.0, a, b])
+    G = np.array([[quad(lambda t: (coef(t).T @ flex @ coef(t))[i, j], 0, np.pi / 2)[0]
+                   for j in range(3)] for i in range(3)])
+    # stationarity in (M0, H) at P = 1, then delta = dU/dP (full arch = 2 halves, U = 1/2 F.G.F)
+    x = np.linalg.solve(G[:2, :2], -G[:2, 2])
+    delta = 2 * (G[2, :2] @ x + G[2, 2])
+    return 1.0 / delta
+
+
+@pytest.mark.parametrize("ab", [(0.0, 0.0), (0.01, 0.03)])
+def test_arch_initial_stiffness_matches_castigliano(ab):
+    a, b = ab
+    R, EI = 2.0, 3.0
+    EA = None if a == 0 else EI / (a * R**2)
+    kGA = None if b == 0 else EI / (b * R**2)
+    v, P = semicircular_arch_path(R, EI, EA, kGA, n=3, v_max=1e-6 * R)
+    k_path = P[1] / v[1]
+    assert k_path == pytest.approx(linear_arch_stiffness(a, b) * EI / R**3, rel=1e-5)
+
+
+@pytest.fixture(scope="module")
+def inextensible_limit():
+    return semicircular_arch_limit_load(1.0, 1.0)
+
+
+def test_arch_inextensible_limit_load(inextensible_limit):
+    p, v = inextensible_limit
+    assert p == pytest.approx(10.46, rel=5e-3)  # P R^2 / EI of the inextensible elastica
+    assert 0.4 < v < 0.55
+    # scaling: P R^2/EI and v/R do not depend on R, EI
+    P2, v2 = semicircular_arch_limit_load(100.0, 4.375e7)
+    assert P2 * 100.0**2 / 4.375e7 == pytest.approx(p, rel=1e-8)
+    assert v2 / 100.0 == pytest.approx(v, rel=1e-6)
+
+
+def test_arch_converges_with_integration_steps(inextensible_limit):
+    p_ref, _ = inextensible_limit
+    p = np.array([semicircular_arch_limit_load(1.0, 1.0, n_steps=n)[0] for n in (12, 24, 48)])
+    err = np.abs(p - p_ref)
+    assert np.all(np.diff(err) < 0)
+    order = np.log2(err[:-1] / err[1:])
+    assert np.all(order > 3.5)  # classical RK4
+    assert err[-1] < 1e-4 * p_ref
+
+
+def test_arch_path_passes_limit_point(inextensible_limit):
+    p_lim, v_lim = inextensible_limit
+    v, P = semicircular_arch_path(1.0, 1.0, n=21)
+    assert v[0] == 0 and abs(P[0]) < 1e-10
+    i = np.argmax(P)
+    assert 0 < i < len(P) - 1  # rising, then falling
+    assert np.all(np.diff(P[: i + 1]) > 0) and np.all(np.diff(P[i:]) < 0)
+    assert P[i] <= p_lim + 1e-10 and P[i] == pytest.approx(p_lim, rel=2e-3)
+    assert abs(v[i] - v_lim) <= v[1]
+
+
+def test_arch_extensible_below_inextensible(inextensible_limit):
+    EI, EA, kGA = section(20.0)
+    P, v = semicircular_arch_limit_load(R_ARCH, EI, EA, kGA)
+    P_inext = inextensible_limit[0] * EI / R_ARCH**2
+    assert P < P_inext
+    assert P * R_ARCH**2 / EI == pytest.approx(10.35, rel=5e-3)
+    assert P == pytest.approx(45.3e3, rel=5e-3)
+    assert 45.0 < v < 50.0
+    # each flexibility alone lowers the limit load too
+    assert semicircular_arch_limit_load(R_ARCH, EI, EA=EA)[0] < P_inext
+    assert semicircular_arch_limit_load(R_ARCH, EI, kGA=kGA)[0] < P_inext
+
+
+# ---------------------------------------------------------------------------------------------
+# beams, plates
+# ---------------------------------------------------------------------------------------------
+
+
+def test_cantilever_tip_deflection():
+    P, L, E_, I = 10.0, 200.0, 2.1e5, 1.0e3
+    w_eb = P * L**3 / (3 * E_ * I)
+    assert cantilever_tip_deflection(P, L, E_, I) == pytest.approx(w_eb)
+    assert cantilever_tip_deflection(P, L, E_, I, kGA=np.inf) == pytest.approx(w_eb)
+    kGA = 5e5
+    assert cantilever_tip_deflection(P, L, E_, I, kGA) - w_eb == pytest.approx(P * L / kGA)
+
+
+def test_plate_buckling_stress():
+    E_, nu, t, b = 2.1e5, 0.3, 2.0, 200.0
+    s4 = plate_buckling_stress(4.0, E_, nu, t, b)
+    assert s4 == pytest.approx(4 * np.pi**2 * E_ / (12 * (1 - nu**2)) * (t / b) ** 2)
+    # a wide plate strip (k = (b/a)^2 with m=1, a << b) buckles as a plate-column of length a
+    a = 20.0
+    k_strip = (1 * b / a + a / (1 * b)) ** 2
+    assert plate_buckling_stress((b / a) ** 2, E_, nu, t, b) == pytest.approx(
+        np.pi**2 * E_ * t**2 / (12 * (1 - nu**2) * a**2))
+    assert plate_buckling_stress(k_strip, E_, nu, t, b) > plate_buckling_stress((b / a) ** 2, E_, nu, t, b)
+
+
+# ---------------------------------------------------------------------------------------------
+# critical load from a load / end-shortening curve
+# ---------------------------------------------------------------------------------------------
+
+
+def synthetic_column_curve(xi0=0.0):
+    """Load / end shortening of a clamped column: linear axial branch plus the elastica.
+
+    Elastica branch parametrised by w/L = xi with P/Pcr = p(xi), Delta_b/L = d(xi); an
+    imperfection xi0 is added as P = Pcr p(xi) (1 - xi0/xi), Delta_b = L (d(xi) - d(xi0)) (the
+    small-deflection amplification xi = xi0/(1 - P/Pcr), on the elastica's stable branch)."""
+    L, b, h = 500.0, 20.0, 10.0
+    I, A = b * h**3 / 12, b * h
+    Pcr = euler_critical_load_clamped(E, I, L)
+    d = np.linspace(0, 0.03, 3001)
+    xi = clamped_elastica_midspan_deflection(d)
+    p = clamped_elastica_load_ratio(d)
+    if xi0 == 0.0:
+        P_post = Pcr * p
+        shorten = P_post * L / (E * A) + d * L
+        P_pre = np.linspace(0, Pcr, 200, endpoint=False)
+        return np.r_[P_pre * L / (E * A), shorten], np.r_[P_pre, P_post], Pcr, Pcr * L / (E * A)
+    d0 = brentq(lambda t: clamped_elastica_midspan_deflection(t) - xi0, 0.0, 0.03, xtol=1e-16)
+    # fine near the origin: d ~ d0 / (1 - P/Pcr)^2 on the pre-buckling part
+    d = np.unique(np.r_[d0 / (1 - np.linspace(0, 0.98, 300)) ** 2, d[d > d0]])
+    xi = clamped_elastica_midspan_deflection(d)
+    P = Pcr * clamped_elastica_load_ratio(d) * (1 - xi0 / xi)
+    shorten = P * L / (E * A) + (d - d0) * L
+    return shorten, P, Pcr, Pcr * L / (E * A)
+
+
+def test_critical_load_bilinear_perfect_column():
+    disp, load, Pcr, dcr = synthetic_column_curve()
+    P_c, d_c = critical_load_bilinear(disp, load)
+    assert P_c == pytest.approx(Pcr, rel=1e-3)
+    assert d_c == pytest.approx(dcr, rel=1e-3)
+
+
+def test_critical_load_bilinear_imperfect_column():
+    disp, load, Pcr, dcr = synthetic_column_curve(xi0=3e-4)  # imperfection L/3333
+    P_c, d_c = critical_load_bilinear(disp, load)
+    assert P_c == pytest.approx(Pcr, rel=2e-2)
+    assert d_c == pytest.approx(dcr, rel=2e-2)
+    # the (low) bias shrinks with the imperfection and with a window farther from the knee
+    err = [Pcr - critical_load_bilinear(*synthetic_column_curve(x)[:2])[0] for x in (1e-3, 3e-4, 1e-4)]
+    assert err[0] > err[1] > err[2] > 0 and err[0] < 0.05 * Pcr
+    P_far, _ = critical_load_bilinear(disp, load, post_range=(5 * dcr, 10 * dcr))
+    assert P_c < P_far < Pcr
+    with pytest.raises(ValueError):
+        critical_load_bilinear(disp, load, post_range=(1e6, 2e6))
