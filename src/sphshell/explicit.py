@@ -17,6 +17,7 @@ import math
 import time
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 
 from . import kernels
@@ -114,6 +115,14 @@ class Workspace:
                 self.energy, self.f_pair, self.f_visc, self.e_hg, self.f_cons, self.tau,
                 self.f_ext, self.v_new, self.omega_new, self.d_tmp, self.work,
                 self.reaction_force, self.reaction_moment, self.acc)
+
+
+SERIAL_BELOW = 4000  # particles: below this a step is too short to amortise thread start-up
+
+
+def default_threads(n: int) -> int:
+    """All cores for large models, one thread for small ones (measured crossover)."""
+    return numba.config.NUMBA_NUM_THREADS if n >= SERIAL_BELOW else 1
 
 
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
@@ -317,10 +326,12 @@ class ExplicitSolver:
         self.state = State.reference(model)
         self.ws = Workspace.allocate(model.n)
         self.step_count = 0
+        self.threads = settings.threads or default_threads(model.n)
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
 
     def step(self, nsteps: int):
         s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state
+        numba.set_num_threads(self.threads)
         a = mech.force_args()
         st.t = kernels.advance(
             int(nsteps), self.dt, st.t, m.positions, m.normals, a[0], a[1], a[2], a[3], a[4],

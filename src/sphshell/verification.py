@@ -549,3 +549,40 @@ def critical_load_bilinear(displacement, load, post_range=None, pre_fraction=0.5
     k1, c1 = np.polyfit(d[sel], P[sel], 1)  # P = k1 d + c1
     delta_c = c1 / (k0 - k1)
     return float(k0 * delta_c), float(delta_c)
+
+
+def clamped_elastica_load_ratio_from_deflection(w_over_L):
+    """P/Pcr of the clamped-clamped elastica as a function of its mid-span deflection w/L.
+
+    Parametrised by the modulus k: P/Pcr = (2K(k)/pi)^2 and w/L = k/K(k) (Timoshenko & Gere,
+    Sec. 2.7), inverted by interpolation on a fine k grid, on the rising part of w(k).
+    """
+    k = np.linspace(0.0, 0.99, 20001)
+    K = ellipk(k * k)
+    w = k / K
+    rising = slice(0, int(np.argmax(w)) + 1)  # w/L peaks (about 0.3) before k = 1
+    k, K, w = k[rising], K[rising], w[rising]
+    if np.any(np.asarray(w_over_L) > w[-1]):
+        raise ValueError(f"w/L beyond the clamped elastica's maximum {w[-1]:.4f}")
+    return np.interp(np.asarray(w_over_L, float), w, (2.0 * K / np.pi) ** 2)
+
+
+def critical_load_from_postbuckling(deflection, load, L, w0=0.0, window=(0.05, 0.25)):
+    """Critical (bifurcation) load of a clamped column from its post-buckling branch.
+
+    Definition used by sphshell for explicit runs: the single factor Pc that best fits
+    (least squares) load = Pc * g(w/L) * (1 - w0/w) on the branch window[0] L <= w <= window[1] L,
+    where w is the mid-span lateral deflection, g the clamped elastica's load ratio as a
+    function of w/L (above) and (1 - w0/w) the first-order amplification of an initial
+    imperfection of amplitude w0 in the buckling mode (Timoshenko & Gere, Sec. 1.11). The
+    quasi-static post-buckling branch is used because the pre-buckling branch of a dynamic
+    displacement-driven run overshoots Pc (the lateral deflection lags the load). Returns
+    (Pc, number of points used).
+    """
+    w = np.asarray(deflection, float)
+    P = np.asarray(load, float)
+    sel = (w >= window[0] * L) & (w <= window[1] * L)
+    if sel.sum() < 3:
+        raise ValueError("too few post-buckling points in the fitting window")
+    g = clamped_elastica_load_ratio_from_deflection(w[sel] / L) * (1.0 - w0 / w[sel])
+    return float(np.sum(P[sel] * g) / np.sum(g * g)), int(sel.sum())
