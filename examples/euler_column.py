@@ -111,10 +111,12 @@ def main():
     ap.add_argument("--ny", type=int, default=5)
     ap.add_argument("--duration", type=float, default=0.03)
     ap.add_argument("--convergence", action="store_true")
+    ap.add_argument("--gradient-order", type=int, default=None, choices=(1, 2))
     ap.add_argument("--out", type=Path, default=Path("results/euler_column"))
     a = ap.parse_args()
     sizes = [(25, 3), (50, 5), (100, 10)] if a.convergence else [(a.nx, a.ny)]
-    cases = [ColumnCase(nx=nx, ny=ny, duration=a.duration) for nx, ny in sizes]
+    extra = {} if a.gradient_order is None else {"gradient_order": a.gradient_order}
+    cases = [ColumnCase(nx=nx, ny=ny, duration=a.duration, **extra) for nx, ny in sizes]
     results = [run(c, a.out) for c in cases]
     if a.convergence:
         print("\nconvergence:  particles  critical-load error  max path error (2-60 mm)")

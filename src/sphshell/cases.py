@@ -27,7 +27,7 @@ from .boundary import PrescribedDisplacement, Support, smooth_step
 from .explicit import ExplicitSettings, ExplicitSolver
 from .geometry import rectangular_plate
 from .material import ElasticMaterial
-from .model import DEFAULT_H_FACTOR, model_from_geometry
+from .model import DEFAULT_GRADIENT_ORDER, DEFAULT_H_FACTOR, model_from_geometry
 
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 
@@ -44,6 +44,7 @@ class ColumnCase:
     imperfection: float = 0.2  # mode-1 amplitude w0 (mm), L/1000
     damping_fraction: float = 0.25  # alpha = fraction * omega_1
     h_factor: float = DEFAULT_H_FACTOR
+    gradient_order: int = DEFAULT_GRADIENT_ORDER
     material: ElasticMaterial = STEEL
 
     @property
@@ -72,7 +73,7 @@ def euler_column(case: ColumnCase = ColumnCase(), **settings):
     normals = np.stack([-slope, np.zeros_like(slope), np.ones_like(slope)], axis=1)
     g.normals[:] = normals / np.linalg.norm(normals, axis=1, keepdims=True)
     model = model_from_geometry(g, case.thickness, case.material, h_factor=case.h_factor,
-                                source="euler column")
+                                gradient_order=case.gradient_order, source="euler column")
     conditions = [
         Support(g.sets["x0"], ("clamped",)),
         Support(g.sets["x1"], ("uy", "uz", "r1", "r2")),

@@ -26,6 +26,7 @@ from .material import ElasticMaterial
 from .neighbours import NeighbourList, find_neighbours
 
 DEFAULT_H_FACTOR = 1.5  # smoothing length h = 1.5 x particle spacing (support radius 3 spacings)
+DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
@@ -130,6 +131,37 @@ def corrected_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     return G, eig
 
 
+def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
+    """Gradient weights exact for fields quadratic in the tangent coordinates.
+
+    Second-order extension of the Randles-Libersky correction (Eqs. 4-5): a kernel-weighted
+    least-squares fit of f_b - f_a by the monomials p = (xi1, xi2, xi1^2, xi1 xi2, xi2^2)
+    (moving least squares through f_a, as in the MSPH of Zhang & Batra 2004), whose linear
+    coefficients are the gradient: G_ab = [M^-1 p_ab W_ab V_b]_(1,2), M = sum_b W_ab V_b p (x) p.
+    Boundary particles keep second-order accuracy, so a quadratic field (pure bending of a
+    strip) has an exact gradient there too. Returns (G, normalised smallest eigenvalue of M).
+    """
+    a, b = nb.owner, nb.idx
+    dX = positions[b] - positions[a]
+    r = np.linalg.norm(dX, axis=1)
+    hab = 0.5 * (h[a] + h[b])
+    s1 = np.einsum("pk,pk->p", frames[a, 0], dX) / h[a]
+    s2 = np.einsum("pk,pk->p", frames[a, 1], dX) / h[a]
+    p = np.stack([s1, s2, s1 * s1, s1 * s2, s2 * s2], axis=1)
+    w = cubic_spline_array(r, hab) * areas[b] * h[a] ** 2
+    M = np.zeros((len(positions), 5, 5))
+    np.add.at(M, a, w[:, None, None] * p[:, :, None] * p[:, None, :])
+    eig = np.zeros(len(positions))
+    has = np.diff(nb.ptr) > 0
+    ev = np.linalg.eigvalsh(M[has])
+    eig[has] = ev[:, 0] / np.maximum(ev[:, -1], 1e-300) * 1e2  # ~O(1e-1..1) when well posed
+    Minv = np.zeros_like(M)
+    ok = eig > 0
+    Minv[ok] = np.linalg.inv(M[ok])
+    G = np.einsum("pij,pj->pi", Minv[a][:, :2, :], p * w[:, None]) / h[a][:, None]
+    return G, eig
+
+
 def _check_correction(eig, positions, nb, source):
     bad = np.flatnonzero(eig < MIN_CORRECTION_EIGENVALUE)
     if len(bad):
@@ -145,7 +177,8 @@ def _check_correction(eig, positions, nb, source):
 
 def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
-                      cells=None, sets=None, source: str = "model") -> Model:
+                      cells=None, sets=None, source: str = "model",
+                      gradient_order: int = DEFAULT_GRADIENT_ORDER) -> Model:
     """Build a model from plain arrays: any particle set on a mid-surface.
 
     positions (n, 3), normals (n, 3), areas (n,), thickness scalar or (n,). ``spacing``
@@ -169,7 +202,12 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     spacing = np.ascontiguousarray(np.broadcast_to(np.asarray(spacing, float), (n,)))
     h = h_factor * spacing
     nb = find_neighbours(X, h)
-    G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
+    if gradient_order == 1:
+        G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
+    elif gradient_order == 2:
+        G, eig = quadratic_gradient_weights(X, frames, areas, h, nb)
+    else:
+        raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
     a, b = nb.owner, nb.idx
     dX = X[b] - X[a]
@@ -198,9 +236,10 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
-                        h_factor: float = DEFAULT_H_FACTOR, source: str = "model") -> Model:
+                        h_factor: float = DEFAULT_H_FACTOR, source: str = "model",
+                        gradient_order: int = DEFAULT_GRADIENT_ORDER) -> Model:
     """Build a model from a generator's or a mesh's :class:`SurfaceGeometry`."""
     return model_from_arrays(geometry.positions, geometry.normals, geometry.areas, thickness,
                              material, tangents=geometry.tangents, spacing=geometry.spacing,
                              h_factor=h_factor, cells=geometry.cells, sets=geometry.sets,
-                             source=source)
+                             source=source, gradient_order=gradient_order)

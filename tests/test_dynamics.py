@@ -1,0 +1,102 @@
+"""Explicit dynamics: momentum conservation, hourglass stability, time step, energy balance."""
+
+import numpy as np
+import pytest
+
+from sphshell.boundary import Force, Support, smooth_step
+from sphshell.explicit import ExplicitSettings, ExplicitSolver, internal_forces
+from sphshell.geometry import rectangular_plate
+from sphshell.model import model_from_geometry
+from sphshell.verification import cantilever_tip_deflection
+
+
+def _momenta(sol):
+    m, st = sol.mech, sol.state
+    lin = np.sum(m.mass[:, None] * st.v, axis=0)
+    ang = np.sum(np.cross(st.x, m.mass[:, None] * st.v), axis=0) + np.sum(
+        m.inertia[:, None] * st.omega, axis=0)
+    return lin, ang
+
+
+def test_free_body_conserves_linear_and_angular_momentum(panel_model):
+    s = ExplicitSettings(duration=1e-4, viscosity=2.0, hourglass=0.1, normal_filter=0.0)
+    sol = ExplicitSolver(panel_model, [], s)
+    rng = np.random.default_rng(3)
+    sol.state.v[:] = 1e3 * rng.standard_normal(sol.state.v.shape)  # mm/s
+    w = 50.0 * rng.standard_normal(sol.state.omega.shape)
+    sol.state.omega[:] = w - np.sum(w * sol.state.d, 1, keepdims=True) * sol.state.d
+    # momenta are those of the half-step velocities: compare before and after whole steps
+    lin0, ang0 = _momenta(sol)
+    sol.step(400)
+    lin1, ang1 = _momenta(sol)
+    p_scale = np.sum(sol.mech.mass) * 1e3
+    assert np.allclose(lin1, lin0, atol=1e-10 * p_scale)
+    L_scale = p_scale * 50.0
+    assert np.allclose(ang1, ang0, atol=1e-6 * L_scale)
+
+
+def test_checkerboard_perturbation_does_not_grow(steel):
+    g = rectangular_plate(40.0, 40.0, 21, 21)
+    m = model_from_geometry(g, 1.0, steel)
+    edges = np.unique(np.concatenate([g.sets[k] for k in ("x0", "x1", "y0", "y1")]))
+    sol = ExplicitSolver(m, [Support(edges, ("clamped",))], ExplicitSettings(duration=1e-3))
+    i = np.rint(m.positions[:, 0] / 2.0).astype(int)
+    j = np.rint(m.positions[:, 1] / 2.0).astype(int)
+    pattern = (-1.0) ** (i + j)
+    interior = np.setdiff1d(np.arange(m.n), edges)
+    sol.state.x[interior, 2] += 1e-3 * pattern[interior]
+    internal_forces(sol.mech, sol.state.x, sol.state.d, sol.state.v, sol.ws)
+    e0 = sol.energies
+    stored0 = e0.internal + e0.hourglass
+    assert stored0 > 0  # the checkerboard is resisted (hourglass control), not free
+    amp0 = np.abs(sol.state.x[:, 2] @ pattern)
+    sol.step(sol.nsteps)
+    amp = np.abs(sol.state.x[:, 2] @ pattern)
+    e = sol.energies
+    assert np.all(np.isfinite(sol.state.x))
+    assert amp <= amp0
+    # no energy is created (stored + kinetic + dissipated <= initial stored energy); the
+    # half-step kinetic energy of this highest-frequency mode is out of phase by O(omega dt),
+    # so the sum is only bounded, not conserved, instant by instant
+    total = e.internal + e.hourglass + e.kinetic + e.viscous_dissipation + e.filter_dissipation
+    assert total <= 1.02 * stored0
+
+
+def test_wave_speed_time_step_is_within_the_stability_limit(plate_model):
+    s = ExplicitSettings(duration=1e-3)
+    sol = ExplicitSolver(plate_model, [], s)
+    ts = sol.time_step
+    wave = min(ts.membrane, ts.shear, ts.rotation)
+    assert ts.power_iteration > 0
+    # the wave-speed estimate is conservative with respect to 2/omega_max
+    assert wave <= ts.power_iteration
+    assert sol.dt == pytest.approx(s.safety_factor * min(wave, ts.power_iteration))
+
+
+@pytest.mark.parametrize("nx,ny", [(26, 5), (51, 9)])
+def test_cantilever_tip_deflection_against_timoshenko_beam(steel, nx, ny):
+    L, b, t, P = 100.0, 10.0, 5.0, 10.0
+    g = rectangular_plate(L, b, nx, ny)
+    m = model_from_geometry(g, t, steel)
+    conds = [Support(g.sets["x0"], ("clamped",)), Force(g.sets["x1"], (0, 0, P), distributed=True)]
+    s = ExplicitSettings(duration=0.03, dynamic_relaxation=True, normal_filter=0.0, viscosity=0.0)
+    sol = ExplicitSolver(m, conds, s)
+    sol.run()
+    tip = np.mean(sol.state.x[g.sets["x1"], 2])
+    ref = cantilever_tip_deflection(P, L, steel.E, b * t ** 3 / 12,
+                                    steel.shear_factor * steel.G * b * t)
+    assert tip == pytest.approx(ref, rel=0.02)
+    # static: the support reaction balances the load
+    assert -sol.reaction(g.sets["x0"])[2] == pytest.approx(P, rel=1e-3)
+
+
+def test_energy_balance_of_a_loaded_plate(steel):
+    g = rectangular_plate(30.0, 10.0, 16, 6)
+    m = model_from_geometry(g, 1.0, steel)
+    conds = [Support(g.sets["x0"], ("clamped",)),
+             Force(g.sets["x1"], (0, 0, 5.0), smooth_step(2e-4), distributed=True)]
+    sol = ExplicitSolver(m, conds, ExplicitSettings(duration=4e-4, damping=2000.0))
+    sol.run()
+    e = sol.energies
+    assert e.external_work > 0 and e.damping_dissipation > 0
+    assert e.relative_balance_error < 1e-3

@@ -1,0 +1,69 @@
+"""Kernel and corrected gradients (Eqs. 2-5)."""
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+
+from sphshell.geometry import rectangular_plate
+from sphshell.kernel import cubic_spline, cubic_spline_array, cubic_spline_derivative_array
+from sphshell.model import ModelError, model_from_arrays
+
+
+def test_cubic_spline_is_normalised_in_2d():
+    h = 1.7
+    total, _ = quad(lambda r: 2 * np.pi * r * cubic_spline(r, h), 0, 2 * h)
+    assert total == pytest.approx(1.0, rel=1e-10)
+
+
+def test_kernel_derivative_matches_finite_difference():
+    h = 1.3
+    r = np.linspace(0.05, 2.5, 50)
+    fd = (cubic_spline_array(r + 1e-6, h) - cubic_spline_array(r - 1e-6, h)) / 2e-6
+    assert np.allclose(cubic_spline_derivative_array(r, h), fd, atol=1e-6)
+
+
+def _gradient(model, f):
+    nb = model.neighbours
+    out = np.zeros((model.n, 2))
+    np.add.at(out, nb.owner, (f[nb.idx] - f[nb.owner])[:, None] * model.grad_weights)
+    return out
+
+
+def test_linear_field_reproduced_at_every_particle_of_a_plate(plate_model):
+    X = plate_model.positions
+    f = 3.0 + 2.0 * X[:, 0] - 5.0 * X[:, 1]
+    g = _gradient(plate_model, f)
+    boundary = (X[:, 0] < 1e-9) | (X[:, 1] < 1e-9) | (X[:, 0] > 40 - 1e-9) | (X[:, 1] > 12 - 1e-9)
+    assert boundary.sum() > 0
+    assert np.allclose(g[:, 0], 2.0, atol=1e-10)
+    assert np.allclose(g[:, 1], -5.0, atol=1e-10)
+
+
+def test_linear_field_in_tangent_coordinates_on_a_curved_panel(panel_model):
+    """On a curved surface, grad X = A is the reference tangent basis; the corrected gradient
+    of a field linear in each particle's own tangent coordinates is exact."""
+    m = panel_model
+    nb = m.neighbours
+    a, b = nb.owner, nb.idx
+    dX = m.positions[b] - m.positions[a]
+    xi1 = np.einsum("pk,pk->p", m.frames[a, 0], dX)
+    xi2 = np.einsum("pk,pk->p", m.frames[a, 1], dX)
+    g = np.zeros((m.n, 2))
+    np.add.at(g, a, (1.5 * xi1 - 0.5 * xi2)[:, None] * m.grad_weights)
+    assert np.allclose(g, [1.5, -0.5], atol=1e-10)
+    # the reference basis is the tangent frame up to the curvature (2nd order) terms
+    J = np.einsum("nik,nkj->nij", m.frames[:, :2], m.basis_ref)
+    assert np.allclose(J, np.eye(2), atol=1e-10)
+
+
+def test_single_row_of_particles_is_a_clear_error(steel):
+    x = np.zeros((10, 3))
+    x[:, 0] = np.arange(10.0)
+    with pytest.raises(ModelError, match=r"particle \d+ at \("):
+        model_from_arrays(x, np.tile([0, 0, 1.0], (10, 1)), np.ones(10), 1.0, steel)
+
+
+def test_neighbour_lists_are_symmetric(plate_model):
+    nb = plate_model.neighbours
+    assert np.array_equal(nb.owner[nb.rev], nb.idx)
+    assert np.array_equal(nb.idx[nb.rev], nb.owner)
