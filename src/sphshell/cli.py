@@ -1,0 +1,99 @@
+"""Command line: ``sphshell run CASE [--out DIR]``, ``check CASE``, ``plot DIR``, ``schema``.
+
+Bad input is one line on stderr naming the file, the key and what was expected, exit code 2,
+and nothing written to DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from . import __version__
+from .boundary import BoundaryError
+from .case import CaseError, case_json_schema, load_case
+from .model import ModelError
+
+
+def _build(path: Path):
+    from .build import build_case
+    case = load_case(path)
+    try:
+        return build_case(case, path)
+    except (ModelError, BoundaryError) as exc:
+        raise CaseError(path, "", str(exc)) from None
+
+
+def cmd_run(args) -> int:
+    from .runner import format_summary, run_case
+    built = _build(args.case)
+    out = args.out or Path("results") / args.case.stem
+    summary = run_case(built, out, progress=not args.quiet)
+    print(format_summary(summary))
+    print(f"results in {out}/ (history.csv, summary.json, fields.pvd, plots/)")
+    return 130 if summary["status"] == "interrupted" else 0
+
+
+def cmd_check(args) -> int:
+    from .explicit import ExplicitSolver
+    from .runner import model_summary
+    built = _build(args.case)
+    solver = ExplicitSolver(built.model, built.conditions, built.settings)
+    s = model_summary(built, solver)
+    print(f"{args.case}: valid ({built.case.name}, {built.case.analysis})")
+    print(f"  particles            {s['particles']}")
+    print(f"  neighbours/particle  min {s['neighbours_min']}, mean {s['neighbours_mean']:.1f}, "
+          f"max {s['neighbours_max']}")
+    print(f"  time step            {s['dt']:.4g} (safety {s['safety_factor']}, governed by "
+          f"{s['dt_governing']}: membrane {s['dt_membrane']:.3g}, shear {s['dt_shear']:.3g}, "
+          f"rotation {s['dt_rotation']:.3g}, power iteration {s['dt_power_iteration']:.3g})")
+    print(f"  steps                {s['steps']}")
+    print(f"  memory               {s['memory_bytes'] / 1e6:.1f} MB")
+    print(f"  run time estimate    {s['run_time_estimate_s']:.0f} s on {s['threads']} thread(s)")
+    print(f"  sets                 " + ", ".join(f"{k} ({len(v)})" for k, v in built.sets.items()))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .results import make_plots, read_history
+    d = args.dir
+    try:
+        header, data = read_history(d / "history.csv")
+        summary = json.loads((d / "summary.json").read_text())
+    except (OSError, ValueError) as exc:
+        print(f"{d}: not a sphshell results directory ({exc})", file=sys.stderr)
+        return 2
+    for f in make_plots(d, header, data, summary.get("plots", []), summary.get("case", "")):
+        print(f)
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="sphshell", description="SPH shell buckling solver")
+    ap.add_argument("--version", action="version", version=f"sphshell {__version__}")
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("run", help="run a case file")
+    p.add_argument("case", type=Path)
+    p.add_argument("--out", type=Path, default=None, help="results directory")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)
+    p = sub.add_parser("check", help="validate a case and print the model summary")
+    p.add_argument("case", type=Path)
+    p.set_defaults(func=cmd_check)
+    p = sub.add_parser("plot", help="redraw the plots of a results directory")
+    p.add_argument("dir", type=Path)
+    p.set_defaults(func=cmd_plot)
+    p = sub.add_parser("schema", help="print the JSON Schema of case files")
+    p.set_defaults(func=lambda a: print(case_json_schema()) or 0)
+    args = ap.parse_args(argv)
+    try:
+        return args.func(args)
+    except CaseError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

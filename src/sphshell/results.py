@@ -1,0 +1,220 @@
+"""Results: history requests, and the files of the results contract.
+
+DIR/history.csv      first column ``time``, then one column per request, ``<name>`` or
+                     ``<name>_<component>``; whole rows appended and flushed (valid at any instant)
+DIR/summary.json     case, version, particles, steps, dt, wall time, final energies, extremes of
+                     each column, critical_load / limit_load where requested (atomic rename)
+DIR/fields.pvd       ParaView collection of DIR/fields/*.vtu: displacement, rotation, normal,
+                     N, M, T, von Mises stress at the top and bottom surfaces, on the surface cells
+DIR/plots/*.png      each requested load-displacement pair, and the energies against time
+DIR/case.toml        a copy of the input
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from . import kernels
+from .explicit import ENERGY_NAMES
+
+COMPONENTS = ("x", "y", "z")
+
+
+def rotation_vectors(R: np.ndarray) -> np.ndarray:
+    return np.array([kernels.rotation_vector(r) for r in R])
+
+
+def history_columns(requests) -> list[str]:
+    cols = []
+    for h in requests:
+        if h.type == "energy":
+            cols += [f"{h.name}_{e}" for e in ENERGY_NAMES]
+        elif h.component == "all":
+            cols += [f"{h.name}_{c}" for c in COMPONENTS]
+        else:
+            cols.append(h.name)
+    return cols
+
+
+def _reduce(values: np.ndarray, h):
+    if h.mode == "particle":
+        v = values[h.particle]
+    elif h.mode == "sum" or h.type in ("reaction", "reaction_moment"):
+        v = values.sum(axis=0)
+    else:
+        v = values.mean(axis=0)
+    if h.component == "all":
+        return list(h.scale * v)
+    if h.component == "magnitude":
+        return [h.scale * float(np.linalg.norm(v))]
+    return [h.scale * float(v["xyz".index(h.component)])]
+
+
+def evaluate_history(solver, requests, sets) -> list[float]:
+    """One row of history values (without time) for the solver's current state."""
+    st, ws, model = solver.state, solver.ws, solver.model
+    row = []
+    energies = None
+    for h in requests:
+        if h.type == "energy":
+            energies = energies or solver.energies.as_dict()
+            row += [h.scale * energies[e] for e in ENERGY_NAMES]
+            continue
+        p = sets[h.set]
+        if h.type == "displacement":
+            values = st.x[p] - model.positions[p]
+        elif h.type == "rotation":
+            values = rotation_vectors(st.R[p])
+        elif h.type == "reaction":
+            values = ws.reaction_force[p]
+        else:
+            values = ws.reaction_moment[p]
+        if h.mode == "particle" and h.type in ("reaction", "reaction_moment"):
+            values = values
+        row += _reduce(values, h)
+    return [float(v) for v in row]
+
+
+class HistoryWriter:
+    """Appends whole rows to history.csv and flushes them."""
+
+    def __init__(self, path: Path, columns):
+        self.path = path
+        self.fh = open(path, "w", newline="", encoding="utf-8")
+        self.writer = csv.writer(self.fh)
+        self.writer.writerow(["time", *columns])
+        self.fh.flush()
+        self.rows: list[list[float]] = []
+
+    def append(self, t: float, values):
+        row = [float(t), *values]
+        self.writer.writerow([repr(v) for v in row])
+        self.fh.flush()
+        self.rows.append(row)
+
+    def close(self):
+        self.fh.close()
+
+
+def write_json_atomic(path: Path, data: dict):
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as fh:
+        json.dump(data, fh, indent=2, default=float)
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+
+
+def von_mises_surfaces(resultants: np.ndarray, thickness: np.ndarray):
+    """Plane-stress von Mises stress at the top and bottom surfaces: s = N/t +- 6 M/t^2."""
+    t = thickness[:, None]
+    out = []
+    for sign in (1.0, -1.0):
+        s = resultants[:, 0:3] / t + sign * 6.0 * resultants[:, 3:6] / t ** 2
+        out.append(np.sqrt(s[:, 0] ** 2 - s[:, 0] * s[:, 1] + s[:, 1] ** 2 + 3 * s[:, 2] ** 2))
+    return out
+
+
+class FieldWriter:
+    """VTU files of the particle fields and the ParaView .pvd collection listing them."""
+
+    def __init__(self, directory: Path, model):
+        self.dir = directory
+        (directory / "fields").mkdir(parents=True, exist_ok=True)
+        self.model = model
+        self.entries: list[tuple[float, str]] = []
+
+    def write(self, solver):
+        import meshio
+        m, st, ws = self.model, solver.state, solver.ws
+        top, bottom = von_mises_surfaces(ws.resultants, m.thickness)
+        cells = [(ct, np.asarray(c)) for ct, c in m.cells] or [
+            ("vertex", np.arange(m.n)[:, None])]
+        point_data = {
+            "displacement": st.x - m.positions, "rotation": rotation_vectors(st.R),
+            "normal": st.d.copy(), "N": ws.resultants[:, 0:3].copy(),
+            "M": ws.resultants[:, 3:6].copy(), "T": ws.resultants[:, 6:8].copy(),
+            "von_mises_top": top, "von_mises_bottom": bottom,
+            "reaction_force": ws.reaction_force.copy(),
+        }
+        name = f"fields/step_{len(self.entries):05d}.vtu"
+        tmp = self.dir / (name + ".tmp.vtu")
+        meshio.write(tmp, meshio.Mesh(st.x.copy(), cells, point_data=point_data))
+        os.replace(tmp, self.dir / name)
+        self.entries.append((float(st.t), name))
+        self._write_pvd()
+
+    def _write_pvd(self):
+        lines = ['<?xml version="1.0"?>',
+                 '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+                 "  <Collection>"]
+        lines += [f'    <DataSet timestep="{t:.9g}" group="" part="0" file="{f}"/>'
+                  for t, f in self.entries]
+        lines += ["  </Collection>", "</VTKFile>", ""]
+        tmp = self.dir / "fields.pvd.tmp"
+        tmp.write_text("\n".join(lines), encoding="utf-8")
+        os.replace(tmp, self.dir / "fields.pvd")
+
+
+def read_history(path: Path):
+    """history.csv as (column names, (rows, columns) array)."""
+    with open(path, encoding="utf-8") as fh:
+        header = next(csv.reader(fh))
+    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+    return header, data
+
+
+def limit_load(displacement, load, drop: float = 0.02):
+    """Maximum load before the load first falls ``drop`` (relative) below its running max."""
+    P = np.asarray(load, float)
+    run = np.maximum.accumulate(P)
+    after = np.flatnonzero(P < (1.0 - drop) * run)
+    after = after[run[after] > 0]
+    if after.size == 0:
+        return None
+    i = int(np.argmax(P[: after[0] + 1]))
+    return {"value": float(P[i]), "displacement": float(np.asarray(displacement)[i]), "index": i}
+
+
+def make_plots(directory: Path, header, data, plots, title: str):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    out = directory / "plots"
+    out.mkdir(exist_ok=True)
+    col = {name: i for i, name in enumerate(header)}
+    written = []
+    for p in plots:
+        if p["x"] not in col or p["y"] not in col:
+            continue
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        ax.plot(data[:, col[p["x"]]], data[:, col[p["y"]]], lw=1.5)
+        ax.set_xlabel(p["x"])
+        ax.set_ylabel(p["y"])
+        ax.set_title(title)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        f = out / f"{p['y']}_vs_{p['x']}.png"
+        fig.savefig(f, dpi=110)
+        plt.close(fig)
+        written.append(f)
+    energy_cols = [c for c in header if any(c.endswith("_" + e) for e in ENERGY_NAMES)]
+    if energy_cols:
+        fig, ax = plt.subplots(figsize=(6.5, 4.2))
+        for c in energy_cols:
+            ax.plot(data[:, 0], data[:, col[c]], label=c)
+        ax.set_xlabel("time")
+        ax.set_ylabel("energy")
+        ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        f = out / "energies.png"
+        fig.savefig(f, dpi=110)
+        plt.close(fig)
+        written.append(f)
+    return written

@@ -1,0 +1,171 @@
+"""Run a built case and write its results (the contract of :mod:`sphshell.results`).
+
+The history is appended row by row while the solver runs; fields are written at their interval;
+Ctrl-C (KeyboardInterrupt) stops cleanly after the current chunk of steps and writes what was
+computed so far, with ``"status": "interrupted"`` in summary.json.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .build import BuiltCase
+from .case import HistorySpec
+from .explicit import ExplicitSolver
+from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns, limit_load,
+                      make_plots, write_json_atomic)
+from .verification import critical_load_bilinear, critical_load_from_postbuckling
+
+
+def history_requests(case):
+    req = list(case.output.history)
+    if not any(h.type == "energy" for h in req):
+        req.append(HistorySpec(name="energy", type="energy"))
+    return req
+
+
+def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
+    m = built.model
+    counts = m.neighbours.counts
+    nbytes = sum(getattr(m, f).nbytes for f in ("positions", "grad_weights", "pair_coords",
+                                                "pair_kernel", "basis_ref")) \
+        + m.neighbours.idx.nbytes * 3 + sum(a.nbytes for a in solver.ws.as_tuple())
+    ts = solver.time_step
+    return {
+        "particles": m.n, "neighbours_min": int(counts.min()),
+        "neighbours_mean": float(counts.mean()), "neighbours_max": int(counts.max()),
+        "dt": ts.dt, "dt_governing": ts.governing, "dt_membrane": ts.membrane,
+        "dt_shear": ts.shear, "dt_rotation": ts.rotation,
+        "dt_power_iteration": ts.power_iteration, "safety_factor": ts.safety_factor,
+        "rotary_inertia_scale": ts.rotary_inertia_scale, "steps": solver.nsteps,
+        "threads": solver.threads, "memory_bytes": int(nbytes),
+        # ~65 ns per particle-neighbour pair and step measured on one core (benchmarks/)
+        "run_time_estimate_s": float(solver.nsteps * counts.sum() * 65e-9 / solver.threads),
+    }
+
+
+def _ke_ratio(header, data):
+    """Largest kinetic/internal energy ratio once the internal energy is 1 % of its maximum."""
+    if "energy_kinetic" not in header or len(data) == 0:
+        return None
+    ke = data[:, header.index("energy_kinetic")]
+    ie = data[:, header.index("energy_internal")]
+    sel = ie > 0.01 * ie.max() if ie.max() > 0 else slice(None)
+    return float(np.max(ke[sel] / np.maximum(ie[sel], 1e-300))) if ie.max() > 0 else None
+
+
+def _detect_loads(case, header, data) -> dict:
+    out = {}
+    col = {n: i for i, n in enumerate(header)}
+    spec = case.output.critical_load
+    if spec is not None:
+        D, P = data[:, col[spec.displacement]], data[:, col[spec.load]]
+        try:
+            if spec.method == "clamped_column_elastica":
+                w = data[:, col[spec.deflection]]
+                Pc, npts = critical_load_from_postbuckling(np.abs(w), P, spec.length,
+                                                           spec.imperfection)
+                i = int(np.argmin(np.abs(np.abs(w) - 0.05 * spec.length)))
+                out["critical_load"] = {"value": Pc, "method": spec.method, "points": npts,
+                                        "displacement": float(D[i])}
+            else:
+                Pc, Dc = critical_load_bilinear(D, P)
+                out["critical_load"] = {"value": float(Pc), "displacement": float(Dc),
+                                        "method": spec.method}
+        except (ValueError, IndexError) as exc:
+            out["critical_load"] = {"value": None, "method": spec.method, "error": str(exc)}
+    spec = case.output.limit_load
+    if spec is not None:
+        res = limit_load(data[:, col[spec.displacement]], data[:, col[spec.load]])
+        out["limit_load"] = ({"value": res["value"], "displacement": res["displacement"],
+                              "time": float(data[res["index"], 0])} if res else
+                             {"value": None, "error": "no drop of the load detected"})
+    return out
+
+
+def run_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
+    """Run the explicit analysis of a built case and write all results to ``out``."""
+    case = built.case
+    solver = ExplicitSolver(built.model, built.conditions, built.settings)
+    out.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(built.file, out / "case.toml")
+    requests = history_requests(case)
+    columns = history_columns(requests)
+    hist = HistoryWriter(out / "history.csv", columns)
+    fields = FieldWriter(out, built.model)
+    s = built.settings
+    f_interval = s.field_interval or s.duration / 20.0
+    next_field = 0.0
+    summary = {"case": case.name, "sphshell_version": __version__, "analysis": case.analysis,
+               "units": case.units, **model_summary(built, solver)}
+    live = next((i for i, h in enumerate(requests) if h.type == "reaction"), 0)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=solver.nsteps, unit="step", dynamic_ncols=True, mininterval=0.5)
+
+    def monitor(sv):
+        nonlocal next_field
+        row = evaluate_history(sv, requests, built.sets)
+        hist.append(sv.state.t, row)
+        if sv.state.t >= next_field - 1e-12 * s.duration:
+            fields.write(sv)
+            next_field += f_interval
+        if bar is not None:
+            bar.set_postfix_str(f"t={sv.state.t:.4g} {columns[live]}={row[live]:.5g}",
+                                refresh=False)
+            bar.update(sv.step_count - bar.n)
+
+    status = "completed"
+    t0 = time.perf_counter()
+    try:
+        solver.run(monitor)
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    if fields.entries and fields.entries[-1][0] < solver.state.t:
+        fields.write(solver)
+    hist.close()
+    data = np.array(hist.rows)
+    header = ["time", *columns]
+    e = solver.energies
+    summary.update({
+        "status": status, "steps_done": solver.step_count, "time_reached": solver.state.t,
+        "wall_time_s": wall, "energies": e.as_dict(),
+        "energy_balance_error": e.relative_balance_error,
+        "kinetic_to_internal_max": _ke_ratio(header, data),
+        "history": {c: {"min": float(np.min(data[:, i + 1])), "max": float(np.max(data[:, i + 1]))}
+                    for i, c in enumerate(columns)} if len(data) else {},
+        "plots": [p.model_dump() for p in case.output.plots],
+    })
+    if len(data) > 2:
+        summary.update(_detect_loads(case, header, data))
+    write_json_atomic(out / "summary.json", summary)
+    if len(data) > 1:
+        make_plots(out, header, data, summary["plots"], case.name)
+    return summary
+
+
+def format_summary(summary: dict) -> str:
+    lines = [f"{summary['case']}: {summary['status']}, {summary['steps_done']} steps, "
+             f"t = {summary['time_reached']:.6g}, wall time {summary['wall_time_s']:.1f} s, "
+             f"energy balance error {100 * summary['energy_balance_error']:.3f} %"]
+    for key in ("critical_load", "limit_load"):
+        v = summary.get(key)
+        if v and v.get("value") is not None:
+            lines.append(f"{key}: {v['value']:.6g} at displacement {v['displacement']:.6g}")
+        elif v:
+            lines.append(f"{key}: not found ({v.get('error')})")
+    if summary.get("kinetic_to_internal_max") is not None and math.isfinite(
+            summary["kinetic_to_internal_max"]):
+        lines.append(f"max kinetic/internal energy: {summary['kinetic_to_internal_max']:.3g}")
+    return "\n".join(lines)
