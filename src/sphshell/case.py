@@ -267,11 +267,15 @@ class CriticalLoadSpec(Strict):
     deflection: str | None = None  # clamped_column_elastica: mid-span deflection history
     length: float | None = None  # clamped_column_elastica: column length
     imperfection: float = 0.0
+    reference: float | None = None  # a reference value to compare with (printed, in summary)
+    reference_source: str = ""
 
 
 class LimitLoadSpec(Strict):
     load: str
     displacement: str
+    reference: float | None = None
+    reference_source: str = ""
 
 
 class OutputSpec(Strict):
@@ -317,12 +321,12 @@ class Case(Strict):
                 if c.amplitude not in known_amps:
                     raise ValueError(f"{group}[{i}].amplitude: unknown amplitude "
                                      f"'{c.amplitude}' (defined: {', '.join(sorted(known_amps))})")
-        hist = {h.name for h in self.output.history}
+        hist = set(history_columns(self.output.history))
         for i, p in enumerate(self.output.plots):
             for ax in ("x", "y"):
                 if getattr(p, ax) not in hist:
-                    raise ValueError(f"output.plots[{i}].{ax}: no history request named "
-                                     f"'{getattr(p, ax)}'")
+                    raise ValueError(f"output.plots[{i}].{ax}: no history column named "
+                                     f"'{getattr(p, ax)}' (columns: {', '.join(sorted(hist))})")
         for key in ("critical_load", "limit_load"):
             spec = getattr(self.output, key)
             if spec is None:
@@ -330,8 +334,22 @@ class Case(Strict):
             for f in ("load", "displacement", "deflection"):
                 v = getattr(spec, f, None)
                 if v is not None and v not in hist:
-                    raise ValueError(f"output.{key}.{f}: no history request named '{v}'")
+                    raise ValueError(f"output.{key}.{f}: no history column named '{v}'")
         return self
+
+
+def history_columns(requests) -> list[str]:
+    """Column names of history.csv after ``time``: <name> or <name>_<component>."""
+    from .explicit import ENERGY_NAMES
+    cols = []
+    for h in requests:
+        if h.type == "energy":
+            cols += [f"{h.name}_{e}" for e in ENERGY_NAMES]
+        elif h.component == "all":
+            cols += [f"{h.name}_{c}" for c in "xyz"]
+        else:
+            cols.append(h.name)
+    return cols
 
 
 def _key_path(loc) -> str:

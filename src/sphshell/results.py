@@ -20,25 +20,11 @@ from pathlib import Path
 import numpy as np
 
 from . import kernels
+from .case import history_columns  # noqa: F401  (re-exported)
 from .explicit import ENERGY_NAMES
-
-COMPONENTS = ("x", "y", "z")
-
 
 def rotation_vectors(R: np.ndarray) -> np.ndarray:
     return np.array([kernels.rotation_vector(r) for r in R])
-
-
-def history_columns(requests) -> list[str]:
-    cols = []
-    for h in requests:
-        if h.type == "energy":
-            cols += [f"{h.name}_{e}" for e in ENERGY_NAMES]
-        elif h.component == "all":
-            cols += [f"{h.name}_{c}" for c in COMPONENTS]
-        else:
-            cols.append(h.name)
-    return cols
 
 
 def _reduce(values: np.ndarray, h):
@@ -74,8 +60,6 @@ def evaluate_history(solver, requests, sets) -> list[float]:
             values = ws.reaction_force[p]
         else:
             values = ws.reaction_moment[p]
-        if h.mode == "particle" and h.type in ("reaction", "reaction_moment"):
-            values = values
         row += _reduce(values, h)
     return [float(v) for v in row]
 

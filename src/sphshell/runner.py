@@ -86,6 +86,12 @@ def _detect_loads(case, header, data) -> dict:
         out["limit_load"] = ({"value": res["value"], "displacement": res["displacement"],
                               "time": float(data[res["index"], 0])} if res else
                              {"value": None, "error": "no drop of the load detected"})
+    for key in ("critical_load", "limit_load"):
+        spec = getattr(case.output, key)
+        if key in out and spec.reference and out[key].get("value") is not None:
+            out[key]["reference"] = spec.reference
+            out[key]["reference_source"] = spec.reference_source
+            out[key]["error"] = out[key]["value"] / spec.reference - 1.0
     return out
 
 
@@ -162,7 +168,9 @@ def format_summary(summary: dict) -> str:
     for key in ("critical_load", "limit_load"):
         v = summary.get(key)
         if v and v.get("value") is not None:
-            lines.append(f"{key}: {v['value']:.6g} at displacement {v['displacement']:.6g}")
+            ref = (f"; reference {v['reference']:.6g} ({v['reference_source']}), error "
+                   f"{100 * v['error']:+.2f} %") if "reference" in v else ""
+            lines.append(f"{key}: {v['value']:.6g} at displacement {v['displacement']:.6g}{ref}")
         elif v:
             lines.append(f"{key}: not found ({v.get('error')})")
     if summary.get("kinetic_to_internal_max") is not None and math.isfinite(

@@ -1,0 +1,119 @@
+"""Case files: examples validate, bad input gives one-line errors with the key path."""
+
+import copy
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sphshell.build import build_case
+from sphshell.case import CaseError, case_json_schema, load_case, validate_case
+
+ROOT = Path(__file__).resolve().parents[1]
+EXAMPLES = sorted((ROOT / "examples").rglob("*.toml"))
+
+SMALL = {
+    "name": "small_plate",
+    "geometry": {"type": "plate", "length": 20.0, "width": 6.0, "nx": 11, "ny": 4},
+    "section": {"thickness": 1.0},
+    "material": {"E": 210000.0, "nu": 0.3, "rho": 7.85e-9},
+    "sets": {"root": {"type": "edge", "name": "x0"}, "tip": {"type": "edge", "name": "x1"},
+             "corner": {"type": "nearest", "point": [20.0, 6.0, 0.0]}},
+    "amplitudes": {"load": {"type": "smooth_step", "duration": 2e-5}},
+    "supports": [{"set": "root", "dofs": ["clamped"]}],
+    "loads": [{"set": "tip", "force": [0.0, 0.0, 1.0], "amplitude": "load"}],
+    "solver": {"duration": 4e-5},
+    "output": {"history_interval": 4e-6, "field_interval": 2e-5,
+               "history": [{"name": "tip_w", "type": "displacement", "set": "tip",
+                            "component": "z"},
+                           {"name": "root_reaction", "type": "reaction", "set": "root"},
+                           {"name": "corner_rotation", "type": "rotation", "set": "corner",
+                            "component": "magnitude"}],
+               "plots": [{"x": "tip_w", "y": "root_reaction_z"}]},
+}
+
+
+def small_case():
+    return copy.deepcopy(SMALL)
+
+
+@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.name)
+def test_every_example_validates_and_builds(path):
+    case = load_case(path)
+    built = build_case(case, path)
+    assert built.model.n > 0 and built.conditions
+
+
+def test_json_schema_is_exported():
+    import json
+    schema = json.loads(case_json_schema())
+    assert "geometry" in schema["properties"] and "solver" in schema["required"]
+
+
+def _error(data):
+    with pytest.raises(CaseError) as exc:
+        case = validate_case(data, "bad.toml")
+        build_case(case, Path("bad.toml"))
+    return str(exc.value)
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda d: d["material"].update(E=-1.0), "material.E"),
+    (lambda d: d["material"].update(nu=0.6), "material.nu"),
+    (lambda d: d["section"].update(thickness=0.0), "section.thickness"),
+    (lambda d: d["geometry"].update(nx=1), "geometry.nx"),
+    (lambda d: d["supports"].append({"set": "nowhere", "dofs": ["clamped"]}), "supports[1].set"),
+    (lambda d: d["supports"].append({"set": "tip", "dofs": ["uq"]}), "supports[1].dofs[0]"),
+    (lambda d: d["loads"][0].update(amplitude="missing"), "loads[0].amplitude"),
+    (lambda d: d["solver"].pop("duration"), "solver.duration"),
+    (lambda d: d.update(colour="red"), "colour"),
+    (lambda d: d["sets"].update(empty={"type": "box", "min": [50, 50, 50], "max": [60, 60, 60]}),
+     "sets.empty"),
+    (lambda d: d["sets"].update(u={"type": "union", "of": ["root", "ghost"]}), "sets.u.of"),
+    (lambda d: d["output"]["plots"].append({"x": "tip_w", "y": "nothing"}), "output.plots[1].y"),
+    (lambda d: d.update(displacements=[{"set": "root", "ux": 1.0}]), "displacements[0].ux"),
+    (lambda d: d.update(imperfections=[{"type": "analytic", "expression": "open('x')"}]),
+     "imperfections[0].expression"),
+    (lambda d: d.update(imperfections=[{"type": "analytic", "expression": "q * 2"}]),
+     "imperfections[0].expression"),
+    (lambda d: d["geometry"].update(type="torus"), "geometry"),
+])
+def test_bad_input_names_the_key(mutate, key):
+    data = small_case()
+    mutate(data)
+    msg = _error(data)
+    assert msg.startswith("bad.toml: ")
+    assert f" {key}:" in msg or msg.startswith(f"bad.toml: {key}")
+    assert "\n" not in msg
+
+
+def test_set_selection(tmp_path):
+    data = small_case()
+    data["sets"].update({
+        "band": {"type": "box", "min": [4.0, -1.0, -1.0], "max": [6.0, 10.0, 1.0]},
+        "both": {"type": "union", "of": ["root", "tip"]},
+        "root_corner": {"type": "intersection", "of": ["root", "corner_line"]},
+        "corner_line": {"type": "edge", "name": "y1"},
+        "ring": {"type": "cylinder_band", "coordinate": "r", "min": 0.0, "max": 2.1},
+    })
+    built = build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
+    X = built.model.positions
+    s = built.sets
+    assert sorted(set(X[s["band"], 0])) == [4.0, 6.0] and len(s["band"]) == 8
+    assert len(s["both"]) == 8
+    assert len(s["root_corner"]) == 1 and np.allclose(X[s["root_corner"][0]], [0, 6, 0])
+    assert np.allclose(X[s["corner"][0]], [20, 6, 0])
+    assert np.all(np.hypot(X[s["ring"], 0], X[s["ring"], 1]) <= 2.1 + 1e-9)
+
+
+def test_imperfection_perturbs_the_geometry(tmp_path):
+    data = small_case()
+    data["imperfections"] = [{"type": "analytic", "expression": "0.01 * sin(pi * x / 20)",
+                              "direction": "normal"}]
+    built = build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
+    X = built.model.positions
+    assert np.allclose(X[:, 2], 0.01 * np.sin(np.pi * X[:, 0] / 20))
+    assert np.all(np.linalg.norm(built.model.normals, axis=1) == pytest.approx(1.0))
