@@ -117,3 +117,84 @@ def test_imperfection_perturbs_the_geometry(tmp_path):
     X = built.model.positions
     assert np.allclose(X[:, 2], 0.01 * np.sin(np.pi * X[:, 0] / 20))
     assert np.all(np.linalg.norm(built.model.normals, axis=1) == pytest.approx(1.0))
+
+
+MALFORMED = [
+    ({"material": {"E": 0.0, "nu": 0.3, "rho": 1e-9}}, "material.E"),
+    ({"material": {"E": 1.0, "nu": -1.0, "rho": 1e-9}}, "material.nu"),
+    ({"material": {"E": 1.0, "nu": 0.3, "rho": -1e-9}}, "material.rho"),
+    ({"material": {"E": 1.0, "nu": 0.3}}, "material.rho"),
+    ({"section": {"thickness": -2.0}}, "section.thickness"),
+    ({"section": {}}, "section.thickness"),
+    ({"geometry": {"type": "plate", "length": 0.0, "width": 6.0, "nx": 11, "ny": 4}},
+     "geometry.length"),
+    ({"geometry": {"type": "plate", "length": 20.0, "width": 6.0, "nx": 11}}, "geometry.ny"),
+    ({"geometry": {"type": "annulus", "r_inner": 5.0, "r_outer": 2.0, "n_radial": 4,
+                   "n_circ": 12}}, "geometry"),
+    ({"geometry": {"type": "mesh", "file": "does_not_exist.inp"}}, "geometry.file"),
+    ({"solver": {"duration": -1.0}}, "solver.duration"),
+    ({"solver": {"duration": 1e-4, "viscosity": -1.0}}, "solver.viscosity"),
+    ({"solver": {"duration": 1e-4, "rotary_inertia_scaling": "sometimes"}},
+     "solver.rotary_inertia_scaling"),
+    ({"solver": {"duration": 1e-4, "dt": 1e-6}}, "solver.dt"),
+    ({"supports": [{"set": "root"}]}, "supports[0].dofs"),
+    ({"supports": [{"set": "root", "dofs": []}]}, "supports[0].dofs"),
+    ({"loads": [{"set": "tip", "force": [1.0, 2.0]}]}, "loads[0].force"),
+    ({"loads": [{"set": "nowhere", "force": [1.0, 2.0, 3.0]}]}, "loads[0].set"),
+    ({"displacements": [{"set": "tip"}]}, "displacements"),
+    ({"amplitudes": {"load": {"type": "ramp"}}}, "amplitudes.load"),
+    ({"amplitudes": {"load": {"type": "tabular", "times": [0.0, 0.0], "values": [0.0, 1.0]}}},
+     "amplitudes.load"),
+    ({"sets": {"root": {"type": "edge", "name": "x7"}}}, "sets.root.name"),
+    ({"sets": {"root": {"type": "box", "min": [0, 0], "max": [1, 1, 1]}}}, "sets.root.min"),
+    ({"sets": {"root": {"type": "sphere_band", "coordinate": "w", "min": 0, "max": 1}}},
+     "sets.root.coordinate"),
+    ({"output": {"history_interval": 1.0}}, "output.history_interval"),
+    ({"output": {"history": [{"name": "a b", "type": "energy"}]}}, "output.history[0].name"),
+    ({"output": {"history": [{"name": "w", "type": "displacement"}]}}, "output.history[0]"),
+    ({"output": {"history": [{"name": "w", "type": "energy"}, {"name": "w", "type": "energy"}]}},
+     "output.history"),
+    ({"output": {"history": [{"name": "w", "type": "displacement", "set": "tip",
+                              "mode": "particle", "particle": 99}]}},
+     "output.history[0].particle"),
+    ({"output": {"history": [{"name": "w", "type": "reaction", "set": "root"}],
+                 "limit_load": {"load": "w", "displacement": "w_x"}}}, "output.limit_load.load"),
+    ({"imperfections": [{"type": "file", "file": "nope.csv"}]}, "imperfections[0].file"),
+    ({"imperfections": [{"type": "analytic"}]}, "imperfections[0]"),
+    ({"analysis": "implicit"}, "analysis"),
+]
+
+
+@pytest.mark.parametrize("patch, key", MALFORMED, ids=[k for _, k in MALFORMED])
+def test_malformed_case_file_exit_code_key_and_no_traceback(tmp_path, capsys, patch, key):
+    from sphshell.cli import main
+    from test_cli import _write_toml
+    data = small_case()
+    data.update(patch)
+    _write_toml(tmp_path / "bad.toml", data)
+    code = main(["run", str(tmp_path / "bad.toml"), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"bad.toml: {key}" in err, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "out").exists()
+
+
+def test_coincident_particles_are_an_error(tmp_path):
+    data = small_case()
+    data["geometry"] = {"type": "annulus", "r_inner": 5.0, "r_outer": 10.0, "n_radial": 4,
+                        "n_circ": 24, "slit": True}
+    data["sets"] = {"root": {"type": "edge", "name": "inner"},
+                    "tip": {"type": "edge", "name": "outer"},
+                    "corner": {"type": "nearest", "point": [10.0, 0.0, 0.0]}}
+    with pytest.raises(CaseError, match="coincide"):
+        build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
+
+
+def test_warnings_for_a_large_safety_factor_and_a_thick_shell(tmp_path):
+    data = small_case()
+    data["solver"]["safety_factor"] = 1.5
+    data["section"]["thickness"] = 20.0
+    built = build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
+    text = " ".join(built.warnings)
+    assert "safety_factor" in text and "thickness" in text

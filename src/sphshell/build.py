@@ -31,6 +31,27 @@ class BuiltCase:
     sets: dict  # name -> particle indices
     conditions: list
     settings: ExplicitSettings
+    warnings: list
+
+
+def physical_warnings(case: Case, model: Model) -> list[str]:
+    """Things that are allowed but that the user should know about."""
+    out = []
+    if case.solver.safety_factor > 1.0:
+        out.append(f"solver.safety_factor = {case.solver.safety_factor:g} > 1: the time step "
+                   f"exceeds the estimated stability limit; expect divergence")
+    t = float(np.max(model.thickness))
+    s = float(np.min(model.spacing))
+    if t > 4.0 * s:
+        out.append(f"section.thickness = {t:g} is {t / s:.1f} x the particle spacing: a shell "
+                   f"model assumes the thickness small compared to the in-plane size; refining "
+                   f"the particles beyond the thickness does not add accuracy")
+    D = model.normal_grad_ref
+    curv = np.sqrt(np.max(np.sum(D ** 2, axis=(1, 2))) / 2.0)
+    if curv > 0 and t * curv > 0.2:
+        out.append(f"section.thickness = {t:g} is {t * curv:.2f} x the smallest radius of "
+                   f"curvature: Reissner-Mindlin shell theory assumes t/R << 1")
+    return out
 
 
 def build_geometry(case: Case, file: Path) -> geo.SurfaceGeometry:
@@ -296,4 +317,5 @@ def build_case(case: Case, file) -> BuiltCase:
         if h.mode == "particle" and h.set is not None and not 0 <= h.particle < len(sets[h.set]):
             raise CaseError(file, f"output.history[{i}].particle",
                             f"index out of range for set '{h.set}' ({len(sets[h.set])} particles)")
-    return BuiltCase(case, file, g, model, sets, conditions, build_settings(case))
+    return BuiltCase(case, file, g, model, sets, conditions, build_settings(case),
+                     physical_warnings(case, model))

@@ -314,6 +314,15 @@ class Case(Strict):
     output: OutputSpec = OutputSpec()
 
     @model_validator(mode="after")
+    def _intervals(self):
+        for key in ("history_interval", "field_interval"):
+            v = getattr(self.output, key)
+            if v is not None and v > self.solver.duration:
+                raise ValueError(f"output.{key}: {v:g} is longer than the run "
+                                 f"(solver.duration = {self.solver.duration:g})")
+        return self
+
+    @model_validator(mode="after")
     def _references(self):
         known_amps = set(self.amplitudes) | {"constant"}
         for group in ("displacements", "loads"):

@@ -21,16 +21,34 @@ def _build(path: Path):
     from .build import build_case
     case = load_case(path)
     try:
-        return build_case(case, path)
+        built = build_case(case, path)
     except (ModelError, BoundaryError) as exc:
         raise CaseError(path, "", str(exc)) from None
+    for w in built.warnings:
+        print(f"warning: {path}: {w}", file=sys.stderr)
+    return built
 
 
 def cmd_run(args) -> int:
-    from .runner import format_summary, run_case
+    from .checkpoint import CheckpointError
+    from .runner import RunDiverged, format_summary, run_case
     built = _build(args.case)
-    out = args.out or Path("results") / args.case.stem
-    summary = run_case(built, out, progress=not args.quiet)
+    out = args.resume or args.out or Path("results") / args.case.stem
+    try:
+        summary = run_case(built, out, progress=not args.quiet, resume=args.resume is not None,
+                           checkpoint_every=args.checkpoint_every)
+    except RunDiverged as exc:
+        print(f"error: {args.case}: {exc}", file=sys.stderr)
+        print(f"the last good state is in {out}/ (history.csv, fields.pvd, checkpoint.npz)",
+              file=sys.stderr)
+        return 3
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: cannot write the results in {out}: {exc.strerror or exc} "
+              f"({exc.filename or ''}); the last checkpoint stays usable", file=sys.stderr)
+        return 4
     print(format_summary(summary))
     print(f"results in {out}/ (history.csv, summary.json, fields.pvd, plots/)")
     return 130 if summary["status"] == "interrupted" else 0
@@ -78,6 +96,10 @@ def main(argv=None) -> int:
     p.add_argument("case", type=Path)
     p.add_argument("--out", type=Path, default=None, help="results directory")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR",
+                   help="continue the run whose results (and checkpoint) are in DIR")
+    p.add_argument("--checkpoint-every", type=float, default=30.0, metavar="SECONDS",
+                   help="wall time between checkpoints (default 30)")
     p.set_defaults(func=cmd_run)
     p = sub.add_parser("check", help="validate a case and print the model summary")
     p.add_argument("case", type=Path)

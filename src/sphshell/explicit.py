@@ -304,6 +304,26 @@ def energies_of(ws: Workspace) -> Energies:
                     float(acc[0]), float(acc[1]), float(acc[2]), float(acc[3]), float(acc[4]))
 
 
+class DivergenceError(RuntimeError):
+    """The run has diverged: where, what, and what to do about it."""
+
+    def __init__(self, step, time_, particle, quantity, cause, remedy):
+        self.step, self.time, self.particle = step, time_, particle
+        self.quantity, self.cause, self.remedy = quantity, cause, remedy
+        super().__init__(f"diverged at step {step} (t = {time_:.6g}), particle {particle}: "
+                         f"{quantity}; likely cause: {cause}; remedy: {remedy}")
+
+
+def _likely_cause(s: ExplicitSettings):
+    if s.safety_factor > 1.0:
+        return (f"time step too large: safety {s.safety_factor:g} > 1",
+                "set solver.safety_factor <= 0.8")
+    if s.hourglass == 0.0:
+        return ("unresisted zero-energy (hourglass) modes", "set solver.hourglass > 0 (e.g. 0.05)")
+    return ("instability of the explicit scheme or a load beyond what the model can carry",
+            "reduce solver.safety_factor, increase damping or refine the particles")
+
+
 class ExplicitSolver:
     """Central-difference integration of a model under boundary conditions.
 
@@ -349,13 +369,54 @@ class ExplicitSolver:
         """Sum of the support reaction forces on a particle set."""
         return self.ws.reaction_force[np.asarray(particles)].sum(axis=0)
 
-    def run(self, monitor=None, progress=None) -> float:
+    def refresh_forces(self):
+        """Recompute the forces of the current state (after a restore)."""
+        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+
+    def snapshot(self) -> dict:
+        """A copy of everything the time loop carries from one step to the next."""
+        st = self.state
+        return {"t": st.t, "x": st.x.copy(), "v": st.v.copy(), "R": st.R.copy(),
+                "d": st.d.copy(), "omega": st.omega.copy(), "acc": self.ws.acc.copy(),
+                "step_count": self.step_count}
+
+    def diagnose(self, balance_limit: float = 0.05, strain_limit: float = 0.5):
+        """None if the state is sound, else a DivergenceError describing the first problem."""
+        st, ws, s = self.state, self.ws, self.settings
+        cause, remedy = _likely_cause(s)
+        for name, arr in (("position", st.x), ("velocity", st.v), ("angular velocity", st.omega),
+                          ("force", ws.f_cons)):
+            bad = ~np.isfinite(arr).all(axis=1)
+            if bad.any():
+                return DivergenceError(self.step_count, st.t, int(np.argmax(bad)),
+                                       f"non-finite {name}", cause, remedy)
+        strain = np.abs(ws.strains[:, :3]).max(axis=1)
+        if strain.max() > strain_limit:
+            p = int(np.argmax(strain))
+            return DivergenceError(self.step_count, st.t, p,
+                                   f"membrane strain {strain[p]:.3g} beyond {strain_limit}",
+                                   cause, remedy)
+        e = self.energies
+        scale = max(abs(e.external_work), e.internal + e.hourglass)
+        if scale > 0 and e.kinetic > 10.0 * scale + 1e-300:
+            p = int(np.argmax(np.sum(self.mech.mass[:, None] * st.v ** 2, axis=1)))
+            return DivergenceError(self.step_count, st.t, p,
+                                   f"kinetic energy {e.kinetic:.3g} growing beyond the work done "
+                                   f"{scale:.3g}", cause, remedy)
+        if self.step_count > 100 and scale > 0 and e.relative_balance_error > balance_limit:
+            p = int(np.argmax(np.abs(ws.energy) + ws.e_hg))
+            return DivergenceError(self.step_count, st.t, p,
+                                   f"energy-balance error {100 * e.relative_balance_error:.2g} % "
+                                   f"above {100 * balance_limit:.2g} %", cause, remedy)
+        return None
+
+    def run(self, monitor=None, progress=None, initial_output: bool = True) -> float:
         """Integrate to the end of the analysis; returns the wall time in seconds."""
         s = self.settings
         interval = s.output_interval or s.duration / 200.0
         chunk = max(1, int(round(interval / self.dt)))
         t0 = time.perf_counter()
-        if monitor is not None:
+        if monitor is not None and initial_output:
             monitor(self)
         while self.step_count < self.nsteps:
             k = min(chunk, self.nsteps - self.step_count)

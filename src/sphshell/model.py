@@ -162,6 +162,19 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     return G, eig
 
 
+def _check_coincident(X, source):
+    """Two particles at the same place are an error (duplicate mesh nodes, a slit)."""
+    from scipy.spatial import cKDTree
+    scale = float(np.ptp(X, axis=0).max()) or 1.0
+    pairs = cKDTree(X).query_pairs(1e-9 * scale, output_type="ndarray")
+    if len(pairs):
+        i, j = (int(v) for v in pairs[0])
+        raise ModelError(
+            f"{source}: particles {i} and {j} coincide at ({X[i, 0]:.6g}, {X[i, 1]:.6g}, "
+            f"{X[i, 2]:.6g}) ({len(pairs)} coincident pair(s)); merge duplicate nodes (slits "
+            f"and other coincident faces need connectivity-aware neighbours, not supported)")
+
+
 def _check_correction(eig, positions, nb, source):
     bad = np.flatnonzero(eig < MIN_CORRECTION_EIGENVALUE)
     if len(bad):
@@ -195,6 +208,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     t = np.ascontiguousarray(np.broadcast_to(np.asarray(thickness, float), (n,)))
     if np.any(~(t > 0)):
         raise ModelError(f"{source}: thickness must be > 0")
+    _check_coincident(X, source)
     frames = local_frames(np.asarray(normals, float), tangents)
     Nrm = np.ascontiguousarray(frames[:, 2])
     if spacing is None:

@@ -67,19 +67,18 @@ def evaluate_history(solver, requests, sets) -> list[float]:
 class HistoryWriter:
     """Appends whole rows to history.csv and flushes them."""
 
-    def __init__(self, path: Path, columns):
+    def __init__(self, path: Path, columns, append: bool = False):
         self.path = path
-        self.fh = open(path, "w", newline="", encoding="utf-8")
+        self.fh = open(path, "a" if append else "w", newline="", encoding="utf-8")
         self.writer = csv.writer(self.fh)
-        self.writer.writerow(["time", *columns])
+        if not append:
+            self.writer.writerow(["time", *columns])
         self.fh.flush()
-        self.rows: list[list[float]] = []
 
     def append(self, t: float, values):
         row = [float(t), *values]
         self.writer.writerow([repr(v) for v in row])
         self.fh.flush()
-        self.rows.append(row)
 
     def close(self):
         self.fh.close()
@@ -107,11 +106,11 @@ def von_mises_surfaces(resultants: np.ndarray, thickness: np.ndarray):
 class FieldWriter:
     """VTU files of the particle fields and the ParaView .pvd collection listing them."""
 
-    def __init__(self, directory: Path, model):
+    def __init__(self, directory: Path, model, entries=None):
         self.dir = directory
         (directory / "fields").mkdir(parents=True, exist_ok=True)
         self.model = model
-        self.entries: list[tuple[float, str]] = []
+        self.entries: list[tuple[float, str]] = list(entries or [])
 
     def write(self, solver):
         import meshio
@@ -150,7 +149,7 @@ def read_history(path: Path):
     with open(path, encoding="utf-8") as fh:
         header = next(csv.reader(fh))
     data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    return header, data
+    return header, data.reshape(-1, len(header))
 
 
 def limit_load(displacement, load, drop: float = 0.02):

@@ -8,7 +8,6 @@ computed so far, with ``"status": "interrupted"`` in summary.json.
 from __future__ import annotations
 
 import math
-import shutil
 import time
 from pathlib import Path
 
@@ -17,9 +16,10 @@ import numpy as np
 from . import __version__
 from .build import BuiltCase
 from .case import HistorySpec
-from .explicit import ExplicitSolver
+from .checkpoint import case_digest, load_checkpoint, restore, save_checkpoint
+from .explicit import DivergenceError, ExplicitSolver
 from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns, limit_load,
-                      make_plots, write_json_atomic)
+                      make_plots, read_history, write_json_atomic)
 from .verification import critical_load_bilinear, critical_load_from_postbuckling
 
 
@@ -95,54 +95,100 @@ def _detect_loads(case, header, data) -> dict:
     return out
 
 
-def run_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
-    """Run the explicit analysis of a built case and write all results to ``out``."""
+class RunDiverged(RuntimeError):
+    """Raised by run_case after the results up to the last good state are written."""
+
+
+def _truncate_history(path: Path, rows: int):
+    """Keep the header and the first ``rows`` data rows (drops a half-written last line)."""
+    with open(path, "rb") as fh:
+        lines = fh.read().split(b"\n")
+    with open(path, "wb") as fh:
+        fh.write(b"\n".join(lines[: rows + 1]) + b"\n")
+        fh.flush()
+
+
+def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = False,
+             checkpoint_every: float = 30.0) -> dict:
+    """Run the explicit analysis of a built case and write all results to ``out``.
+
+    A checkpoint is written every ``checkpoint_every`` seconds of wall time, at Ctrl-C and on
+    divergence (the last good state); ``resume=True`` continues from ``out``'s checkpoint.
+    """
     case = built.case
+    case_text = built.file.read_text(encoding="utf-8")
+    digest = case_digest(case_text)
     solver = ExplicitSolver(built.model, built.conditions, built.settings)
-    out.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(built.file, out / "case.toml")
     requests = history_requests(case)
     columns = history_columns(requests)
-    hist = HistoryWriter(out / "history.csv", columns)
-    fields = FieldWriter(out, built.model)
     s = built.settings
     f_interval = s.field_interval or s.duration / 20.0
-    next_field = 0.0
+    book = {"case_digest": digest, "history_rows": 0, "fields": [], "next_field": 0.0}
+    if resume:
+        data, book = load_checkpoint(out, digest)
+        restore(solver, data)
+        _truncate_history(out / "history.csv", book["history_rows"])
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "case.toml").write_text(case_text, encoding="utf-8")
+    hist = HistoryWriter(out / "history.csv", columns, append=resume)
+    fields = FieldWriter(out, built.model, [tuple(e) for e in book["fields"]])
     summary = {"case": case.name, "sphshell_version": __version__, "analysis": case.analysis,
                "units": case.units, **model_summary(built, solver)}
     live = next((i for i, h in enumerate(requests) if h.type == "reaction"), 0)
     bar = None
     if progress:
         from tqdm import tqdm
-        bar = tqdm(total=solver.nsteps, unit="step", dynamic_ncols=True, mininterval=0.5)
+        bar = tqdm(total=solver.nsteps, initial=solver.step_count, unit="step",
+                   dynamic_ncols=True, mininterval=0.5)
+    good = {"snapshot": solver.snapshot(), "book": dict(book)}
+    last_checkpoint = [time.perf_counter()]
+
+    def checkpoint(snapshot=None, bk=None):
+        if snapshot is not None:
+            restore(solver, snapshot)
+        save_checkpoint(out, solver, bk or book)
+        last_checkpoint[0] = time.perf_counter()
 
     def monitor(sv):
-        nonlocal next_field
+        problem = sv.diagnose()
+        if problem is not None:
+            raise problem
         row = evaluate_history(sv, requests, built.sets)
         hist.append(sv.state.t, row)
-        if sv.state.t >= next_field - 1e-12 * s.duration:
+        book["history_rows"] += 1
+        if sv.state.t >= book["next_field"] - 1e-12 * s.duration:
             fields.write(sv)
-            next_field += f_interval
+            book["fields"] = [list(e) for e in fields.entries]
+            book["next_field"] += f_interval
+        good["snapshot"], good["book"] = sv.snapshot(), dict(book)
+        if time.perf_counter() - last_checkpoint[0] > checkpoint_every:
+            checkpoint()
         if bar is not None:
             bar.set_postfix_str(f"t={sv.state.t:.4g} {columns[live]}={row[live]:.5g}",
                                 refresh=False)
             bar.update(sv.step_count - bar.n)
 
-    status = "completed"
+    status, failure = "completed", None
     t0 = time.perf_counter()
     try:
-        solver.run(monitor)
+        solver.run(monitor, initial_output=not resume)
     except KeyboardInterrupt:
         status = "interrupted"
+    except DivergenceError as exc:
+        status, failure = "diverged", exc
     finally:
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
-    if fields.entries and fields.entries[-1][0] < solver.state.t:
+    if status != "completed":
+        # back to the last state that passed the checks; keep it resumable
+        checkpoint(good["snapshot"], good["book"])
+        book = good["book"]
+    if not fields.entries or fields.entries[-1][0] < solver.state.t:
         fields.write(solver)
     hist.close()
-    data = np.array(hist.rows)
-    header = ["time", *columns]
+    header, data = read_history(out / "history.csv")
     e = solver.energies
     summary.update({
         "status": status, "steps_done": solver.step_count, "time_reached": solver.state.t,
@@ -153,11 +199,18 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
                     for i, c in enumerate(columns)} if len(data) else {},
         "plots": [p.model_dump() for p in case.output.plots],
     })
+    if failure is not None:
+        summary["divergence"] = {"step": failure.step, "time": failure.time,
+                                 "particle": failure.particle, "quantity": failure.quantity,
+                                 "cause": failure.cause, "remedy": failure.remedy,
+                                 "message": str(failure)}
     if len(data) > 2:
         summary.update(_detect_loads(case, header, data))
     write_json_atomic(out / "summary.json", summary)
     if len(data) > 1:
         make_plots(out, header, data, summary["plots"], case.name)
+    if failure is not None:
+        raise RunDiverged(str(failure))
     return summary
 
 
