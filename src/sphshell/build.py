@@ -37,7 +37,7 @@ class BuiltCase:
 def physical_warnings(case: Case, model: Model) -> list[str]:
     """Things that are allowed but that the user should know about."""
     out = []
-    if case.solver.safety_factor > 1.0:
+    if case.solver is not None and case.solver.safety_factor > 1.0:
         out.append(f"solver.safety_factor = {case.solver.safety_factor:g} > 1: the time step "
                    f"exceeds the estimated stability limit; expect divergence")
     t = float(np.max(model.thickness))
@@ -130,6 +130,9 @@ def apply_imperfections(case: Case, g: geo.SurfaceGeometry, file: Path):
                                 f"got an array of shape {shape.shape}")
             total += imp.amplitude * shape
             continue
+        if imp.type == "mode":
+            total += imp.amplitude * _buckling_mode(file, key, imp, len(X))
+            continue
         if imp.type == "analytic":
             r = np.hypot(X[:, 0], X[:, 1])
             variables = {"x": X[:, 0], "y": X[:, 1], "z": X[:, 2], "r": r,
@@ -143,6 +146,26 @@ def apply_imperfections(case: Case, g: geo.SurfaceGeometry, file: Path):
     new = X + total
     normals = _normals_after(g, new)
     return geo.SurfaceGeometry(new, normals, g.areas, g.tangents, g.cells, g.sets, g.spacing)
+
+
+def _buckling_mode(file, key, imp, n):
+    """Mode imp.mode of a buckle run (DIR/modes.npz), scaled to a largest translation of 1."""
+    path = file.parent / imp.file
+    if path.is_dir():
+        path = path / "modes.npz"
+    try:
+        with np.load(path) as z:
+            modes = z["displacements"]
+    except (OSError, KeyError, ValueError) as exc:
+        raise CaseError(file, key + ".file", f"cannot read buckling modes from {path} "
+                        f"({exc}); run the case with analysis = \"buckle\" first") from None
+    if modes.shape[1] != n:
+        raise CaseError(file, key + ".file", f"the modes in {path} have {modes.shape[1]} "
+                        f"particles, this model has {n}")
+    if imp.mode > len(modes):
+        raise CaseError(file, key + ".mode", f"{path} holds {len(modes)} modes")
+    m = modes[imp.mode - 1]
+    return m / np.max(np.abs(m))
 
 
 def _normals_after(g: geo.SurfaceGeometry, points: np.ndarray) -> np.ndarray:
@@ -284,8 +307,10 @@ def build_conditions(case: Case, sets: dict, file: Path) -> list:
     return out
 
 
-def build_settings(case: Case) -> ExplicitSettings:
+def build_settings(case: Case) -> ExplicitSettings | None:
     s, o = case.solver, case.output
+    if s is None:
+        return None
     return ExplicitSettings(
         duration=s.duration, safety_factor=s.safety_factor, viscosity=s.viscosity,
         hourglass=s.hourglass, normal_filter=s.normal_filter, damping=s.damping,

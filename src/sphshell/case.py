@@ -207,10 +207,11 @@ class LoadSpec(Strict):
 class ImperfectionSpec(Strict):
     """A geometric perturbation of the reference surface (stress-free)."""
 
-    type: Literal["analytic", "file", "random"]
+    type: Literal["analytic", "file", "random", "mode"]
     amplitude: float = 1.0
     expression: str | None = None  # analytic: function of x, y, z, r, theta (numpy syntax)
-    file: str | None = None  # file: CSV of per-particle displacements (dx, dy, dz)
+    file: str | None = None  # file: CSV of dx, dy, dz per particle; mode: a buckle results dir
+    mode: Annotated[int, Field(ge=1)] = 1  # mode: which buckling mode (1 = lowest)
     seed: int = 0  # random
     direction: Literal["normal", "x", "y", "z"] = "normal"
 
@@ -218,9 +219,28 @@ class ImperfectionSpec(Strict):
     def _complete(self):
         if self.type == "analytic" and not self.expression:
             raise ValueError("an analytic imperfection needs 'expression'")
-        if self.type == "file" and not self.file:
-            raise ValueError("a file imperfection needs 'file'")
+        if self.type in ("file", "mode") and not self.file:
+            raise ValueError(f"a {self.type} imperfection needs 'file'")
         return self
+
+
+class StaticSpec(Strict):
+    """Static analysis: lambda scales all loads and prescribed motions (amplitudes ignored)."""
+
+    method: Literal["arc_length", "newton"] = "arc_length"
+    lpf_max: Positive = 1.0
+    initial_increment: Positive = 0.02
+    max_increments: Annotated[int, Field(ge=1)] = 400
+    max_iterations: Annotated[int, Field(ge=2)] = 12
+    force_tolerance: Positive = 1e-6
+    detect_bifurcation: bool = True
+    branch_switch: bool = True
+
+
+class BuckleSpec(Strict):
+    """Linear buckling: (K0 + lambda K_sigma) phi = 0 about the linear state at amplitude 1."""
+
+    modes: Annotated[int, Field(ge=1, le=50)] = 5
 
 
 class SolverSpec(Strict):
@@ -299,7 +319,7 @@ class OutputSpec(Strict):
 class Case(Strict):
     name: str = "case"
     units: str = "mm, N, MPa, t/mm^3, s"
-    analysis: Literal["explicit"] = "explicit"
+    analysis: Literal["explicit", "static", "buckle"] = "explicit"
     geometry: Geometry
     section: Section
     material: Material
@@ -310,11 +330,22 @@ class Case(Strict):
     displacements: list[DisplacementSpec] = []
     loads: list[LoadSpec] = []
     imperfections: list[ImperfectionSpec] = []
-    solver: SolverSpec
+    solver: SolverSpec | None = None
+    static: StaticSpec = StaticSpec()
+    buckle: BuckleSpec = BuckleSpec()
     output: OutputSpec = OutputSpec()
 
     @model_validator(mode="after")
+    def _solver_for_explicit(self):
+        if self.analysis == "explicit" and self.solver is None:
+            raise ValueError("solver: an explicit analysis needs a [solver] block with "
+                             "'duration'")
+        return self
+
+    @model_validator(mode="after")
     def _intervals(self):
+        if self.solver is None or self.analysis != "explicit":
+            return self
         for key in ("history_interval", "field_interval"):
             v = getattr(self.output, key)
             if v is not None and v > self.solver.duration:

@@ -31,11 +31,11 @@ def _build(path: Path):
 
 def cmd_run(args) -> int:
     from .checkpoint import CheckpointError
-    from .runner import RunDiverged, format_summary, run_case
+    from .runner import RunDiverged, format_summary, run_analysis
     built = _build(args.case)
     out = args.resume or args.out or Path("results") / args.case.stem
     try:
-        summary = run_case(built, out, progress=not args.quiet, resume=args.resume is not None,
+        summary = run_analysis(built, out, progress=not args.quiet, resume=args.resume is not None,
                            checkpoint_every=args.checkpoint_every)
     except RunDiverged as exc:
         print(f"error: {args.case}: {exc}", file=sys.stderr)
@@ -55,10 +55,11 @@ def cmd_run(args) -> int:
 
 
 def cmd_check(args) -> int:
-    from .explicit import ExplicitSolver
+    from .explicit import ExplicitSettings, ExplicitSolver
     from .runner import model_summary
     built = _build(args.case)
-    solver = ExplicitSolver(built.model, built.conditions, built.settings)
+    settings = built.settings or ExplicitSettings(duration=1.0)
+    solver = ExplicitSolver(built.model, built.conditions, settings)
     s = model_summary(built, solver)
     print(f"{args.case}: valid ({built.case.name}, {built.case.analysis})")
     print(f"  particles            {s['particles']}")

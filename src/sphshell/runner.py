@@ -215,9 +215,27 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
 
 
 def format_summary(summary: dict) -> str:
-    lines = [f"{summary['case']}: {summary['status']}, {summary['steps_done']} steps, "
-             f"t = {summary['time_reached']:.6g}, wall time {summary['wall_time_s']:.1f} s, "
-             f"energy balance error {100 * summary['energy_balance_error']:.3f} %"]
+    if summary.get("analysis") == "buckle":
+        lines = [f"{summary['case']}: linear buckling, {len(summary['buckling_factors'])} modes, "
+                 f"wall time {summary['wall_time_s']:.1f} s",
+                 "buckling factors: " + ", ".join(f"{f:.6g}" for f in summary["buckling_factors"])]
+        if summary.get("buckling_loads"):
+            lines.append(f"buckling loads ({summary['buckling_load_reference']}): "
+                         + ", ".join(f"{f:.6g}" for f in summary["buckling_loads"]))
+        if "buckling_load_error" in summary:
+            lines.append(f"first buckling load vs reference: "
+                         f"{100 * summary['buckling_load_error']:+.2f} %")
+        return "\n".join(lines)
+    if summary.get("analysis") == "static":
+        lines = [f"{summary['case']}: static, {summary['status']}, {summary['increments']} "
+                 f"increments, lambda = {summary['lpf_reached']:.6g}, wall time "
+                 f"{summary['wall_time_s']:.1f} s"]
+        for c in summary.get("critical_points", []):
+            lines.append(f"{c['kind']} point at lambda = {c['lpf']:.6g}")
+    else:
+        lines = [f"{summary['case']}: {summary['status']}, {summary['steps_done']} steps, "
+                 f"t = {summary['time_reached']:.6g}, wall time {summary['wall_time_s']:.1f} s, "
+                 f"energy balance error {100 * summary['energy_balance_error']:.3f} %"]
     for key in ("critical_load", "limit_load"):
         v = summary.get(key)
         if v and v.get("value") is not None:
@@ -230,3 +248,167 @@ def format_summary(summary: dict) -> str:
             summary["kinetic_to_internal_max"]):
         lines.append(f"max kinetic/internal energy: {summary['kinetic_to_internal_max']:.3g}")
     return "\n".join(lines)
+
+
+def _hourglass(case) -> float:
+    return case.solver.hourglass if case.solver is not None else 0.05
+
+
+def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
+    """Static path (Newton or arc length); history rows are converged increments and the
+    ``time`` column is the load proportionality factor lambda."""
+    from .static import StaticSettings, StaticSolver
+    case = built.case
+    sp = case.static
+    settings = StaticSettings(lpf_max=sp.lpf_max, method=sp.method,
+                              initial_increment=sp.initial_increment,
+                              max_increments=sp.max_increments, max_iterations=sp.max_iterations,
+                              force_tolerance=sp.force_tolerance,
+                              detect_bifurcation=sp.detect_bifurcation,
+                              branch_switch=sp.branch_switch, hourglass=_hourglass(case))
+    solver = StaticSolver(built.model, built.conditions, settings)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "case.toml").write_text(built.file.read_text(encoding="utf-8"), encoding="utf-8")
+    requests = history_requests(case)
+    columns = history_columns(requests)
+    hist = HistoryWriter(out / "history.csv", columns)
+    fields = FieldWriter(out, built.model)
+    f_every = case.output.field_interval or sp.lpf_max / 20.0
+    nxt = [0.0]
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=sp.lpf_max, unit="lpf", dynamic_ncols=True, mininterval=0.5,
+                   bar_format="{l_bar}{bar}| lambda {n:.4g}/{total:.4g} [{elapsed}<{remaining}{postfix}]")
+
+    def monitor(sv):
+        row = evaluate_history(sv, requests, built.sets)
+        hist.append(sv.lpf, row)
+        if sv.lpf >= nxt[0] - 1e-12:
+            fields.write(sv)
+            nxt[0] += f_every
+        if bar is not None:
+            bar.set_postfix_str(f"increment {sv.step_count} {columns[0]}={row[0]:.5g}",
+                                refresh=False)
+            bar.update(max(sv.lpf, 0.0) - bar.n)
+
+    t0 = time.perf_counter()
+    status = "completed"
+    try:
+        res = solver.run(monitor)
+        if not res.converged:
+            status = "not converged"
+    except KeyboardInterrupt:
+        res, status = None, "interrupted"
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t0
+    hist.close()
+    header, data = read_history(out / "history.csv")
+    summary = {"case": case.name, "sphshell_version": __version__, "analysis": "static",
+               "units": case.units, "particles": built.model.n, "status": status,
+               "time_column": "load proportionality factor lambda",
+               "increments": solver.step_count, "lpf_reached": solver.lpf, "wall_time_s": wall,
+               "energies": solver.energies.as_dict(), "plots": [p.model_dump() for p in
+                                                                  case.output.plots],
+               "history": {c: {"min": float(np.min(data[:, i + 1])),
+                               "max": float(np.max(data[:, i + 1]))}
+                           for i, c in enumerate(columns)} if len(data) else {}}
+    if res is not None:
+        summary["message"] = res.message
+        summary["critical_points"] = [vars(c) for c in res.critical_points]
+        summary["iterations"] = res.iterations
+    if len(data) > 2:
+        summary.update(_detect_loads(case, header, data))
+    write_json_atomic(out / "summary.json", summary)
+    if len(data) > 1:
+        make_plots(out, header, data, summary["plots"], case.name)
+    return summary
+
+
+class _ReferenceState:
+    """What the history requests read, for the linear reference state of a buckle run."""
+
+    def __init__(self, model, result):
+        from .explicit import Energies, State, Workspace
+        self.model = model
+        self.state = State.reference(model)
+        self.state.x = model.positions + result.reference_displacement
+        self.state.R = np.array([kernels_rodrigues(w) for w in result.reference_rotation])
+        self.ws = Workspace.allocate(model.n)
+        self.ws.reaction_force[:] = result.reaction_force
+        self.ws.reaction_moment[:] = result.reaction_moment
+        self.energies = Energies(0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def kernels_rodrigues(w):
+    from .kernels import rodrigues
+    return rodrigues(float(w[0]), float(w[1]), float(w[2]))
+
+
+def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
+    """Linear buckling: factors, loads (factor x the case's load/reaction history request at
+    the reference state), and mode shapes as VTU fields and modes.npz."""
+    import meshio
+    from .buckling import linear_buckling
+    from .explicit import Mechanics
+    from .results import rotation_vectors  # noqa: F401
+    case = built.case
+    m = built.model
+    mech = Mechanics(m, m.mass, m.rotary_inertia, _hourglass(case), 0.0)
+    t0 = time.perf_counter()
+    res = linear_buckling(mech, built.conditions, k=case.buckle.modes)
+    wall = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "case.toml").write_text(built.file.read_text(encoding="utf-8"), encoding="utf-8")
+    np.savez(out / "modes.npz", factors=res.factors, displacements=res.displacements,
+             rotations=res.rotations)
+    (out / "fields").mkdir(exist_ok=True)
+    cells = [(ct, np.asarray(c)) for ct, c in m.cells] or [("vertex", np.arange(m.n)[:, None])]
+    entries = []
+    for i, (u, r) in enumerate(zip(res.displacements, res.rotations)):
+        name = f"fields/mode_{i + 1:02d}.vtu"
+        meshio.write(out / name, meshio.Mesh(m.positions, cells, point_data={
+            "displacement": u, "rotation": r, "normal": m.normals}))
+        entries.append((i + 1, name))
+    lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">',
+             "  <Collection>"] + [f'    <DataSet timestep="{t}" file="{f}"/>' for t, f in entries] \
+        + ["  </Collection>", "</VTKFile>", ""]
+    (out / "fields.pvd").write_text("\n".join(lines))
+    requests = [h for h in case.output.history if h.type != "energy"]
+    ref = _ReferenceState(m, res)
+    values = evaluate_history(ref, requests, built.sets)
+    cols = history_columns(requests)
+    reference = dict(zip(cols, values))
+    spec = case.output.critical_load or case.output.limit_load
+    load_name = spec.load if spec is not None else next(
+        (c for c, h in zip(cols, requests) if h.type == "reaction"), None)
+    with open(out / "history.csv", "w", encoding="utf-8") as fh:
+        fh.write("time," + ",".join(["buckling_factor"] + (["buckling_load"] if load_name else []))
+                 + "\n")
+        for i, f in enumerate(res.factors):
+            row = [i + 1, f] + ([f * reference[load_name]] if load_name else [])
+            fh.write(",".join(repr(float(v)) for v in row) + "\n")
+    summary = {"case": case.name, "sphshell_version": __version__, "analysis": "buckle",
+               "units": case.units, "particles": m.n, "status": "completed",
+               "time_column": "mode number", "wall_time_s": wall,
+               "buckling_factors": [float(f) for f in res.factors],
+               "reference_values": reference, "buckling_load_reference": load_name,
+               "buckling_loads": ([float(f * reference[load_name]) for f in res.factors]
+                                  if load_name else None)}
+    if case.output.critical_load and case.output.critical_load.reference and load_name:
+        summary["buckling_load_error"] = (summary["buckling_loads"][0]
+                                          / case.output.critical_load.reference - 1.0)
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def run_analysis(built: BuiltCase, out: Path, progress: bool = True, resume: bool = False,
+                 checkpoint_every: float = 30.0) -> dict:
+    a = built.case.analysis
+    if a == "static":
+        return run_static_case(built, out, progress)
+    if a == "buckle":
+        return run_buckle_case(built, out, progress)
+    return run_case(built, out, progress, resume, checkpoint_every)

@@ -1,0 +1,338 @@
+"""Static equilibrium paths: Newton-Raphson under load or displacement control, and arc-length
+continuation (Riks 1979; Crisfield 1981, cylindrical constraint) with automatic step control,
+cut-back on divergence, limit- and bifurcation-point detection and branch switching.
+
+Same discretisation as the explicit solver: the residual is -dPi/dq plus the external loads,
+the tangent the exact Hessian of :mod:`sphshell.tangent`. The load proportionality factor
+lambda (LPF) scales every load and every prescribed displacement of the case at once (their
+amplitudes are ignored: a static analysis follows lambda, not time), so that
+
+    g(u, lambda) = f_int(u_F, u_P = lambda u_hat_P) + lambda f_hat_F = 0       on the free DOFs F,
+    dg/du_F = -K_FF,   dg/dlambda = f_hat_F - K_FP u_hat_P =: q.
+
+Arc-length constraint on the whole displacement increment (free and prescribed DOFs, rotations
+weighted by a length L_c so that the norm is homogeneous): |du_F|^2 + dlambda^2 |u_hat_P|^2
++ psi^2 dlambda^2 |f_hat|^2 / k_ref^2 = ds^2 (psi = 1 only matters for force-driven cases).
+The root of Crisfield's quadratic is the one that keeps the path going forward.
+
+Critical points. A limit point is where lambda passes a maximum along the path; a bifurcation
+point is where the lowest eigenvalue of K_FF changes sign while lambda keeps increasing
+(eigsh, shift-invert about 0). At a bifurcation the path is continued on the secondary branch
+by adding the critical mode, scaled to the current arc length, to the state (branch switching).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .boundary import BoundaryArrays, compile_boundary
+from .buckling import _gram_schmidt, reference_state
+from .explicit import Energies, Mechanics, State, Workspace, internal_forces
+from .model import Model
+from .tangent import apply_increment, rotation_axes, tangent_and_forces
+
+
+@dataclass
+class StaticSettings:
+    """Controls of a static analysis (lambda is the load proportionality factor)."""
+
+    lpf_max: float = 1.0  # stop when lambda reaches this (e.g. 1: the full prescribed motion)
+    method: str = "arc_length"  # "arc_length" or "newton" (load/displacement control)
+    initial_increment: float = 0.02  # first increment of lambda
+    max_increments: int = 400
+    max_iterations: int = 12
+    target_iterations: int = 5
+    force_tolerance: float = 1e-6  # |g| <= tol * max(|reactions|, |f_hat|, 1)
+    displacement_tolerance: float = 1e-8  # |du| <= tol * |Delta u|
+    min_arc_fraction: float = 1e-4  # smallest ds relative to the first one before giving up
+    max_arc_factor: float = 8.0  # largest ds relative to the first one
+    hourglass: float = 0.05
+    detect_bifurcation: bool = True
+    branch_switch: bool = True
+    stop: object = None  # callable(solver) -> bool, e.g. a displacement reached
+
+
+@dataclass
+class CriticalPoint:
+    kind: str  # "limit" or "bifurcation"
+    lpf: float
+    increment: int
+    eigenvalue_before: float = float("nan")
+    eigenvalue_after: float = float("nan")
+
+
+@dataclass
+class StaticResult:
+    lpf: list = field(default_factory=list)
+    iterations: list = field(default_factory=list)
+    lowest_eigenvalue: list = field(default_factory=list)
+    critical_points: list = field(default_factory=list)
+    converged: bool = True
+    message: str = ""
+
+
+class StaticSolver:
+    """Equilibrium path of a model under the (scaled) loads and prescribed motions of a case.
+
+    Offers the attributes the history requests read (``state``, ``ws.reaction_force``,
+    ``model``, ``energies``), so the explicit outputs apply unchanged; ``state.t`` is lambda.
+    """
+
+    def __init__(self, model: Model, conditions, settings: StaticSettings):
+        self.model = model
+        self.settings = settings
+        self.boundary: BoundaryArrays = compile_boundary(model, conditions)
+        self.mech = Mechanics(model, model.mass, model.rotary_inertia, settings.hourglass, 0.0)
+        self.state = State.reference(model)
+        self.ws = Workspace.allocate(model.n)
+        self.lpf = 0.0
+        self.step_count = 0
+        n = model.n
+        axes = self.axes()
+        constrained, value, force = reference_state(model, self.boundary, axes)
+        fixed_rot = self._fixed_rotations()
+        constrained[:, 3:] |= fixed_rot
+        self.constrained = constrained.ravel()
+        self.free = ~self.constrained
+        self.u_hat = value.ravel()  # prescribed generalised displacement at lambda = 1
+        self.f_hat = force.ravel()  # reference external force at lambda = 1
+        Lc = float(np.mean(model.spacing))
+        self.weight = np.tile([1.0, 1.0, 1.0, Lc * Lc, Lc * Lc], n)
+        self.u_total = np.zeros(5 * n)  # accumulated generalised displacement (for the norm)
+        self._refresh()
+
+    # ------------------------------------------------------------------ state
+    def _fixed_rotations(self) -> np.ndarray:
+        bc = self.boundary
+        fixed = np.zeros((self.model.n, 2), bool)
+        fixed[(bc.rot_mode == 2) | (bc.rot_mode == 3)] = True
+        for a in np.flatnonzero(bc.rot_mode == 1):
+            k = len(self._rot1_basis(a)) - 1
+            fixed[a, :min(k, 2)] = True
+        return fixed
+
+    def _rot1_basis(self, a):
+        bc, st = self.boundary, self.state
+        vecs = [st.d[a]]
+        for j in range(bc.rot_naxes[a]):
+            ax = bc.rot_axes[a, j]
+            vecs.append(st.R[a] @ ax if bc.rot_material[a, j] else ax)
+        return _gram_schmidt(vecs)
+
+    def axes(self) -> np.ndarray:
+        """Rotation axes per particle: the turned frame, or the fixed axes of partial supports."""
+        st = self.state
+        axes = rotation_axes(self.model, st.d, st.R)
+        for a in np.flatnonzero(self.boundary.rot_mode == 1):
+            basis = self._rot1_basis(a)
+            if len(basis) >= 2:
+                axes[a, 0] = basis[1]
+                axes[a, 1] = np.cross(st.d[a], basis[1])
+        return axes
+
+    def _refresh(self):
+        """Forces, tangent and reactions of the current state."""
+        st = self.state
+        self._axes = self.axes()
+        self.K, self.f_int, _ = tangent_and_forces(self.mech, st.x, st.d, frames_now=self._axes)
+        internal_forces(self.mech, st.x, st.d, None, self.ws)
+        total = self.f_int + self.lpf * self.f_hat
+        r = np.where(self.constrained, -total, 0.0).reshape(-1, 5)
+        self.ws.reaction_force[:] = r[:, :3]
+        self.ws.reaction_moment[:] = (r[:, 3, None] * self._axes[:, 0]
+                                      + r[:, 4, None] * self._axes[:, 1])
+        st.t = self.lpf
+
+    def residual(self) -> np.ndarray:
+        return (self.f_int + self.lpf * self.f_hat)[self.free]
+
+    @property
+    def energies(self) -> Energies:
+        internal = float(np.sum(self.ws.energy))
+        hourglass = float(np.sum(self.ws.e_hg))
+        work = self._work
+        return Energies(internal, hourglass, 0.0, work, 0.0, 0.0, 0.0, 0.0)
+
+    _work = 0.0
+
+    def _apply(self, du_free: np.ndarray, dlpf: float):
+        dq = np.zeros_like(self.u_hat)
+        dq[self.free] = du_free
+        dq[self.constrained] = dlpf * self.u_hat[self.constrained]
+        old_total = self.f_int + self.lpf * self.f_hat
+        st = self.state
+        st.x, st.d, st.R = apply_increment(st.x, st.d, st.R, dq, self._axes)
+        self.lpf += dlpf
+        self.u_total += dq
+        self._refresh()
+        # external work by trapezoid on the generalised path: loads and support reactions
+        new_total = self.f_int + self.lpf * self.f_hat
+        ext_old = np.where(self.constrained, -old_total, 0.0) + (self.lpf - dlpf) * self.f_hat
+        ext_new = np.where(self.constrained, -new_total, 0.0) + self.lpf * self.f_hat
+        self._work += 0.5 * float((ext_old + ext_new) @ dq)
+
+    def snapshot(self):
+        st = self.state
+        return (st.x.copy(), st.d.copy(), st.R.copy(), self.lpf, self.u_total.copy(), self._work)
+
+    def restore(self, snap):
+        st = self.state
+        st.x, st.d, st.R = snap[0].copy(), snap[1].copy(), snap[2].copy()
+        self.lpf, self.u_total, self._work = snap[3], snap[4].copy(), snap[5]
+        self._refresh()
+
+    # ------------------------------------------------------------------ linear algebra
+    def _Kff(self):
+        return self.K[self.free][:, self.free].tocsc()
+
+    def _load_vector(self, K):
+        q = self.f_hat[self.free].copy()
+        P = self.constrained & (self.u_hat != 0.0)
+        if np.any(P):
+            q -= self.K[self.free][:, P] @ self.u_hat[P]
+        return q
+
+    def lowest_eigenvalue(self):
+        """The eigenvalue of K_FF nearest zero and its mode (shift-invert about 0)."""
+        Kff = self._Kff()
+        n = Kff.shape[0]
+        if n < 3:
+            return float("nan"), None
+        try:
+            vals, vecs = spla.eigsh(Kff, k=1, sigma=0.0, which="LM")
+        except (RuntimeError, spla.ArpackNoConvergence):
+            return float("nan"), None
+        return float(vals[0]), vecs[:, 0]
+
+    def _norm2(self, du_free, dlpf):
+        w = self.weight[self.free]
+        P = self.constrained & (self.u_hat != 0.0)
+        up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
+        return float(np.sum(w * du_free ** 2)) + dlpf * dlpf * up
+
+    # ------------------------------------------------------------------ path following
+    def run(self, monitor=None) -> StaticResult:
+        s = self.settings
+        res = StaticResult()
+        if monitor is not None:
+            monitor(self)
+        # first arc length from the first load increment along the initial tangent
+        K = self._Kff()
+        lu = spla.splu(K)
+        q = self._load_vector(K)
+        du_t = lu.solve(q)
+        ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
+        ds = ds0
+        prev = (s.initial_increment * du_t, s.initial_increment)
+        eig_prev, _ = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
+        lpf_hist = [0.0]
+        switched = False
+        for inc in range(1, s.max_increments + 1):
+            snap = self.snapshot()
+            ok, iters, step = self._increment(ds, prev)
+            if not ok:
+                self.restore(snap)
+                ds *= 0.5
+                if ds < s.min_arc_fraction * ds0:
+                    res.converged = False
+                    res.message = (f"no convergence at lambda = {self.lpf:.6g} even with the arc "
+                                   f"length cut to {ds:.3g}")
+                    break
+                continue
+            prev = step
+            self.step_count = inc
+            res.lpf.append(self.lpf)
+            res.iterations.append(iters)
+            eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
+            res.lowest_eigenvalue.append(eig)
+            if len(lpf_hist) >= 2 and lpf_hist[-1] > lpf_hist[-2] and self.lpf < lpf_hist[-1]:
+                res.critical_points.append(CriticalPoint("limit", lpf_hist[-1], inc - 1))
+            if np.sign(eig) != np.sign(eig_prev) and eig_prev > 0 and self.lpf > lpf_hist[-1]:
+                # eigenvalue crosses zero while the load still rises: bifurcation
+                lam_c = lpf_hist[-1] + (self.lpf - lpf_hist[-1]) * eig_prev / (eig_prev - eig)
+                res.critical_points.append(CriticalPoint("bifurcation", lam_c, inc, eig_prev, eig))
+                if s.branch_switch and not switched and mode is not None:
+                    self._switch_branch(mode, ds)
+                    switched = True
+            eig_prev = eig
+            lpf_hist.append(self.lpf)
+            if monitor is not None:
+                monitor(self)
+            if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
+                break
+            ds = min(ds * math.sqrt(s.target_iterations / max(iters, 1)), s.max_arc_factor * ds0)
+        return res
+
+    def _switch_branch(self, mode, ds):
+        """Add the critical mode, scaled to the arc length, to the state."""
+        w = self.weight[self.free]
+        scale = ds / math.sqrt(float(np.sum(w * mode ** 2)))
+        self._apply(scale * mode, 0.0)
+
+    def _increment(self, ds, prev):
+        """One converged increment of arc length ds (or of lambda for Newton control)."""
+        s = self.settings
+        K = self._Kff()
+        lu = spla.splu(K)
+        q = self._load_vector(K)
+        du_t = lu.solve(q)
+        fixed_lpf = s.method == "newton"
+        if fixed_lpf:
+            dl = min(s.initial_increment, s.lpf_max - self.lpf)
+        else:
+            dl = ds / math.sqrt(self._norm2(du_t, 1.0))
+            # keep going forward along the path
+            d_sign = 1.0 if (float(np.sum(self.weight[self.free] * du_t * prev[0]))
+                             + prev[1] >= 0) else -1.0
+            dl *= d_sign
+            if self.lpf + dl > s.lpf_max:
+                dl = s.lpf_max - self.lpf  # last increment: land on lpf_max by Newton
+                fixed_lpf = True
+        Du = dl * du_t
+        self._apply(Du, dl)
+        Dl = dl
+        scale_f = max(float(np.max(np.abs(self.f_int))), float(np.max(np.abs(self.f_hat))), 1e-30)
+        for it in range(1, s.max_iterations + 1):
+            g = self.residual()
+            if not np.all(np.isfinite(g)):
+                return False, it, prev
+            K = self._Kff()
+            try:
+                lu = spla.splu(K)
+            except RuntimeError:
+                return False, it, prev
+            du_g = lu.solve(g)
+            if fixed_lpf:
+                dlam = 0.0
+            else:
+                du_t = lu.solve(self._load_vector(K))
+                w = self.weight[self.free]
+                P = self.constrained & (self.u_hat != 0.0)
+                up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
+                a = float(np.sum(w * du_t ** 2)) + up
+                b = 2.0 * float(np.sum(w * (Du + du_g) * du_t)) + 2.0 * Dl * up
+                c = float(np.sum(w * (Du + du_g) ** 2)) + Dl * Dl * up - ds * ds
+                disc = b * b - 4 * a * c
+                if disc < 0:
+                    return False, it, prev
+                roots = [(-b + math.sqrt(disc)) / (2 * a), (-b - math.sqrt(disc)) / (2 * a)]
+                # Crisfield: the root whose new increment is closest in direction to the old
+                dots = [float(np.sum(w * Du * (Du + du_g + r * du_t))) + Dl * (Dl + r) * up
+                        for r in roots]
+                dlam = roots[int(np.argmax(dots))]
+            step = du_g + dlam * du_t
+            self._apply(step, dlam)
+            Du = Du + step
+            Dl += dlam
+            gn = float(np.max(np.abs(self.residual()))) if self.free.any() else 0.0
+            un = math.sqrt(float(np.sum(self.weight[self.free] * step ** 2)))
+            Un = math.sqrt(float(np.sum(self.weight[self.free] * Du ** 2))) or 1.0
+            if gn <= s.force_tolerance * scale_f and un <= max(s.displacement_tolerance * Un,
+                                                                1e-14):
+                return True, it, (Du, Dl)
+        return False, s.max_iterations, prev
