@@ -4,7 +4,9 @@ Builds flat square-ish steel plates of N = 250, 2 500 and 25 000 particles (250 
 --large), clamped along one short edge and loaded by a transverse force on the opposite edge,
 and times ``ExplicitSolver.step`` (the whole compiled time loop: three neighbour passes of the
 internal forces, normal filter, velocity update, constraints, configuration update, energy
-accounting) after a warm-up, on 1 thread and on all threads (numba.set_num_threads).
+accounting) after a warm-up, on 1 thread and on all threads (numba.set_num_threads). The plate
+starts in motion (smooth bending velocity plus a small seeded random part) so that the timed
+steps see a developed state.
 
     python benchmarks/step_cost.py            # table
     python benchmarks/step_cost.py --json     # one JSON object
@@ -53,7 +55,18 @@ def build(n: int, threads: int) -> ExplicitSolver:
     conditions = [Support(g.sets["x0"], ("clamped",)),
                   Force(g.sets["x1"], (0.0, 0.0, load), ramp(1e-4), distributed=True)]
     settings = ExplicitSettings(duration=1.0, threads=threads)
-    return ExplicitSolver(model, conditions, settings, power_iteration=False)
+    solver = ExplicitSolver(model, conditions, settings, power_iteration=False)
+    # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
+    # that the timed steps see a developed state: no particles at rest, no subnormal numbers
+    # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
+    X = model.positions
+    L = float(np.ptp(X[:, 0]))
+    rng = np.random.default_rng(12345)
+    v = solver.state.v
+    v[:, 2] = 100.0 * (X[:, 0] / L) ** 2
+    v += 1.0 * rng.standard_normal(v.shape)
+    v[g.sets["x0"]] = 0.0
+    return solver
 
 
 def time_steps(solver: ExplicitSolver, threads: int, steps: int, repeats: int) -> float:

@@ -50,7 +50,8 @@ def test_every_example_validates_and_builds(path):
 def test_json_schema_is_exported():
     import json
     schema = json.loads(case_json_schema())
-    assert "geometry" in schema["properties"] and "solver" in schema["required"]
+    assert "geometry" in schema["properties"] and "geometry" in schema["required"]
+    assert "solver" in schema["properties"] and "static" in schema["properties"]
 
 
 def _error(data):

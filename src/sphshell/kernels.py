@@ -28,9 +28,20 @@ along the current line between particles (momentum conserving, dissipative).
 
 All per-particle loops are gathers over symmetric neighbour lists (no scatter), so they run in
 parallel (prange) with results independent of the number of threads.
+
+Performance notes. Each per-particle loop is compiled twice from the same code: with
+``parallel=True`` (prange) and as a serial twin (prange runs as range). The entry points pick
+the twin when numba runs on one thread, which saves the start-up of a parallel region (a few
+microseconds, seven per step; it dominates small models); the arithmetic of each particle is
+identical in both, so results do not depend on the thread count. Pair and neighbour indices are
+converted to unsigned integers before they index an array, so that numba emits no
+negative-index wraparound code in the inner loops. Rotations are composed with scalar 3x3
+products (no temporary arrays, no BLAS call per particle) and the constraint step uses scratch
+arrays allocated once per ``advance`` call.
 """
 
 import math
+import types
 
 import numpy as np
 from numba import njit, prange
@@ -40,22 +51,53 @@ from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contr
 from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
                        transverse_shear_resultant)
 
+try:  # the thread count as parfors read it (numba.get_num_threads() in jit code is not cacheable)
+    from numba.np.ufunc.parallel import _iget_num_threads
+except ImportError:  # pragma: no cover - other numba versions: decide by size alone
+    _iget_num_threads = None
+
+SERIAL_BELOW = 1000  # particles: serial twins below this size if the thread count is unknown
+_U = np.uint64  # unsigned indices: no negative-index wraparound code in the inner loops
+
+
+if _iget_num_threads is not None:
+    @njit(cache=True, inline="always")
+    def _serial(n):
+        """True when numba runs on one thread: use the serial twins (no parallel region)."""
+        return _iget_num_threads() == 1
+else:  # pragma: no cover
+    @njit(cache=True, inline="always")
+    def _serial(n):
+        return n < SERIAL_BELOW
+
+
+def _twins(loop):
+    """(parallel, serial) compilations of one per-particle loop written with prange.
+
+    The serial twin is a copy of the Python function under another name (its own cache entry)
+    compiled without parallel=True, where prange is a plain range.
+    """
+    twin = types.FunctionType(loop.__code__, loop.__globals__, loop.__name__ + "_serial",
+                              loop.__defaults__, loop.__closure__)
+    twin.__qualname__ = loop.__qualname__ + "_serial"
+    twin.__module__ = loop.__module__
+    twin.__doc__ = loop.__doc__
+    return njit(cache=True, parallel=True)(loop), njit(cache=True)(twin)
+
 
 # --------------------------------------------------------------------------------------------
 # internal forces
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, parallel=True)
-def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
-                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
-    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad)."""
+def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
+                  kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     n = x.shape[0]
     for a in prange(n):
         xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
         a1x = a1y = a1z = a2x = a2y = a2z = 0.0
         d1x = d1y = d1z = d2x = d2y = d2z = 0.0
-        for p in range(ptr[a], ptr[a + 1]):  # Eq. (4): grad f_a = sum_b (f_b - f_a) G_ab
-            b = idx[p]
+        for p in range(_U(ptr[a]), _U(ptr[a + 1])):  # Eq. (4): grad f_a = sum_b (f_b - f_a) G_ab
+            b = _U(idx[p])
             g0 = G[p, 0]
             g1 = G[p, 1]
             dx0 = x[b, 0] - xa0
@@ -147,10 +189,23 @@ def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref
         S[a, 2] = A * (s0 * a1z + s1 * a2z)
 
 
-@njit(cache=True, parallel=True)
-def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
-                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
-    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
+_strains_parallel, _strains_serial = _twins(_strains_loop)
+
+
+@njit(cache=True)
+def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
+                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad)."""
+    if _serial(x.shape[0]):
+        _strains_serial(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
+                        nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
+    else:
+        _strains_parallel(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
+                          nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
+
+
+def _hourglass_loop(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                    c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
     n = x.shape[0]
     for a in prange(n):
         fx = fy = fz = 0.0
@@ -158,59 +213,71 @@ def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick
         p00 = p10 = p20 = p01 = p11 = p21 = 0.0
         s0 = s1 = s2 = 0.0
         energy = 0.0
+        xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
+        da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
+        va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
+        ta = thick[a]
+        Aa = area[a]
         a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
         a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
-        for p in range(ptr[a], ptr[a + 1]):
-            b = idx[p]
-            dx0 = x[b, 0] - x[a, 0]
-            dx1 = x[b, 1] - x[a, 1]
-            dx2 = x[b, 2] - x[a, 2]
+        for p in range(_U(ptr[a]), _U(ptr[a + 1])):
+            b = _U(idx[p])
+            dx0 = x[b, 0] - xa0
+            dx1 = x[b, 1] - xa1
+            dx2 = x[b, 2] - xa2
             if c_hg > 0.0:
                 c0, c1, c2 = coef[p, 0], coef[p, 1], coef[p, 2]
-                q = rev[p]
+                q = _U(rev[p])
                 r0, r1, r2 = coef[q, 0], coef[q, 1], coef[q, 2]
                 # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d
-                e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * d[a, 0]
+                e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
                                   - r0 * grad_x[b, 0, 0] - r1 * grad_x[b, 0, 1] - r2 * d[b, 0])
-                e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * d[a, 1]
+                e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
                                   - r0 * grad_x[b, 1, 0] - r1 * grad_x[b, 1, 1] - r2 * d[b, 1])
-                e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * d[a, 2]
+                e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
                                   - r0 * grad_x[b, 2, 0] - r1 * grad_x[b, 2, 1] - r2 * d[b, 2])
                 k = c_hg * khg[p]
-                energy += 0.5 * k * (e0 * e0 + e1 * e1 + e2 * e2)
-                fx += 2.0 * k * e0
-                fy += 2.0 * k * e1
-                fz += 2.0 * k * e2
-                p00 -= k * e0 * c0
-                p10 -= k * e1 * c0
-                p20 -= k * e2 * c0
-                p01 -= k * e0 * c1
-                p11 -= k * e1 * c1
-                p21 -= k * e2 * c1
-                s0 -= k * e0 * c2
-                s1 -= k * e1 * c2
-                s2 -= k * e2 * c2
+                ke0 = k * e0
+                ke1 = k * e1
+                ke2 = k * e2
+                # energy 1/2 k |e|^2 and force 2 k e: the factors 1/2 and 2 are applied after the
+                # loop (scaling by a power of two is exact, so the sums are the same)
+                energy += k * (e0 * e0 + e1 * e1 + e2 * e2)
+                fx += ke0
+                fy += ke1
+                fz += ke2
+                p00 -= ke0 * c0
+                p10 -= ke1 * c0
+                p20 -= ke2 * c0
+                p01 -= ke0 * c1
+                p11 -= ke1 * c1
+                p21 -= ke2 * c1
+                s0 -= ke0 * c2
+                s1 -= ke1 * c2
+                s2 -= ke2 * c2
             if mu_visc > 0.0:
-                w0 = v[a, 0] - v[b, 0]
-                w1 = v[a, 1] - v[b, 1]
-                w2 = v[a, 2] - v[b, 2]
-                r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx
-                th = -(w0 * dx0 + w1 * dx1 + w2 * dx2) / r
-                if th < 0.0:
+                w0 = va0 - v[b, 0]
+                w1 = va1 - v[b, 1]
+                w2 = va2 - v[b, 2]
+                # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx; only
+                # approaching pairs (theta < 0, i.e. wd > 0) are damped: tested before the sqrt
+                wd = w0 * dx0 + w1 * dx1 + w2 * dx2
+                if wd > 0.0:
+                    r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+                    th = -wd / r
                     pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
-                    tb = 0.5 * (thick[a] + thick[b])
-                    coefv = rho * tb * area[a] * area[b] * pi_ab * (-dwk[p]) / r
+                    tb = 0.5 * (ta + thick[b])
+                    coefv = rho * tb * Aa * area[b] * pi_ab * (-dwk[p]) / r
                     vx -= coefv * dx0  # pushes a away from b
                     vy -= coefv * dx1
                     vz -= coefv * dx2
-        f_pair[a, 0] = fx
-        f_pair[a, 1] = fy
-        f_pair[a, 2] = fz
+        f_pair[a, 0] = 2.0 * fx
+        f_pair[a, 1] = 2.0 * fy
+        f_pair[a, 2] = 2.0 * fz
         f_visc[a, 0] = vx
         f_visc[a, 1] = vy
         f_visc[a, 2] = vz
-        e_hg[a] = energy
+        e_hg[a] = 0.5 * energy
         P[a, 0, 0] += p00
         P[a, 1, 0] += p10
         P[a, 2, 0] += p20
@@ -222,9 +289,22 @@ def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick
         S[a, 2] += s2
 
 
-@njit(cache=True, parallel=True)
-def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
-    """Pass 3: f_b = -dPi/dx_b (Eq. 21) and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
+_hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
+
+
+@njit(cache=True)
+def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
+    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
+    if _serial(x.shape[0]):
+        _hourglass_serial(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                          c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+    else:
+        _hourglass_parallel(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+
+
+def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
     n = d.shape[0]
     for b in prange(n):
         g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
@@ -233,9 +313,9 @@ def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
         h0 = S[b, 0] - (Q[b, 0, 0] * gsum[b, 0] + Q[b, 0, 1] * gsum[b, 1])
         h1 = S[b, 1] - (Q[b, 1, 0] * gsum[b, 0] + Q[b, 1, 1] * gsum[b, 1])
         h2 = S[b, 2] - (Q[b, 2, 0] * gsum[b, 0] + Q[b, 2, 1] * gsum[b, 1])
-        for p in range(ptr[b], ptr[b + 1]):
-            c = idx[p]
-            q = rev[p]  # pair (c, b): G_cb
+        for p in range(_U(ptr[b]), _U(ptr[b + 1])):
+            c = _U(idx[p])
+            q = _U(rev[p])  # pair (c, b): G_cb
             w0 = G[q, 0]
             w1 = G[q, 1]
             g0 += P[c, 0, 0] * w0 + P[c, 0, 1] * w1
@@ -253,12 +333,24 @@ def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
         tau[b, 2] = -(d[b, 0] * h1 - d[b, 1] * h0)
 
 
+_gather_parallel, _gather_serial = _twins(_gather_loop)
+
+
+@njit(cache=True)
+def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
+    """Pass 3: f_b = -dPi/dx_b (Eq. 21) and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
+    if _serial(d.shape[0]):
+        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+    else:
+        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+
+
 # --------------------------------------------------------------------------------------------
 # rotations (Eqs. 24-25)
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
-def rodrigues(t0, t1, t2):
-    """Rotation matrix of the rotation vector t (Eq. 25, Rodrigues' formula)."""
+def _rodrigues_entries(t0, t1, t2):
+    """Entries R00, R01, R02, R10, ..., R22 of the rotation of vector t (Eq. 25, Rodrigues)."""
     th2 = t0 * t0 + t1 * t1 + t2 * t2
     th = math.sqrt(th2)
     if th < 1e-8:
@@ -267,17 +359,46 @@ def rodrigues(t0, t1, t2):
     else:
         s = math.sin(th) / th
         c = (1.0 - math.cos(th)) / th2
+    return (1.0 - c * (t1 * t1 + t2 * t2), -s * t2 + c * t0 * t1, s * t1 + c * t0 * t2,
+            s * t2 + c * t0 * t1, 1.0 - c * (t0 * t0 + t2 * t2), -s * t0 + c * t1 * t2,
+            -s * t1 + c * t0 * t2, s * t0 + c * t1 * t2, 1.0 - c * (t0 * t0 + t1 * t1))
+
+
+@njit(cache=True, inline="always")
+def rodrigues(t0, t1, t2):
+    """Rotation matrix of the rotation vector t (Eq. 25, Rodrigues' formula)."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
     R = np.empty((3, 3))
-    R[0, 0] = 1.0 - c * (t1 * t1 + t2 * t2)
-    R[1, 1] = 1.0 - c * (t0 * t0 + t2 * t2)
-    R[2, 2] = 1.0 - c * (t0 * t0 + t1 * t1)
-    R[0, 1] = -s * t2 + c * t0 * t1
-    R[1, 0] = s * t2 + c * t0 * t1
-    R[0, 2] = s * t1 + c * t0 * t2
-    R[2, 0] = -s * t1 + c * t0 * t2
-    R[1, 2] = -s * t0 + c * t1 * t2
-    R[2, 1] = s * t0 + c * t1 * t2
+    R[0, 0] = r00
+    R[0, 1] = r01
+    R[0, 2] = r02
+    R[1, 0] = r10
+    R[1, 1] = r11
+    R[1, 2] = r12
+    R[2, 0] = r20
+    R[2, 1] = r21
+    R[2, 2] = r22
     return R
+
+
+@njit(cache=True, inline="always")
+def _matmul3(a00, a01, a02, a10, a11, a12, a20, a21, a22,
+             b00, b01, b02, b10, b11, b12, b20, b21, b22):
+    """Entries of the 3x3 product A B, row by row."""
+    return (a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21,
+            a00 * b02 + a01 * b12 + a02 * b22,
+            a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21,
+            a10 * b02 + a11 * b12 + a12 * b22,
+            a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21,
+            a20 * b02 + a21 * b12 + a22 * b22)
+
+
+@njit(cache=True, inline="always")
+def _rotated(t0, t1, t2, b00, b01, b02, b10, b11, b12, b20, b21, b22):
+    """Entries of exp(t) B, row by row."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
+    return _matmul3(r00, r01, r02, r10, r11, r12, r20, r21, r22,
+                    b00, b01, b02, b10, b11, b12, b20, b21, b22)
 
 
 @njit(cache=True)
@@ -334,10 +455,11 @@ def internal_forces(x, v, d, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, sh
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
 
 
-@njit(cache=True, parallel=True)
-def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
-                          v_new, omega_new):
-    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations)."""
+# --------------------------------------------------------------------------------------------
+# time integration
+# --------------------------------------------------------------------------------------------
+def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega, v_new,
+                    omega_new):
     n = v.shape[0]
     for a in prange(n):
         for k in range(3):
@@ -350,31 +472,62 @@ def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau
             omega_new[a, k] -= w * d[a, k]
 
 
-@njit(cache=True, parallel=True)
+_integrate_parallel, _integrate_serial = _twins(_integrate_loop)
+
+
+@njit(cache=True)
+def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+                          v_new, omega_new):
+    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations)."""
+    if _serial(v.shape[0]):
+        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+                          v_new, omega_new)
+    else:
+        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+                            v_new, omega_new)
+
+
+def _update_loop(dt, N0, x, v_new, omega_new, R, d):
+    n = x.shape[0]
+    for a in prange(n):
+        for k in range(3):
+            x[a, k] += dt * v_new[a, k]
+        n00, n01, n02, n10, n11, n12, n20, n21, n22 = _rotated(
+            dt * omega_new[a, 0], dt * omega_new[a, 1], dt * omega_new[a, 2],
+            R[a, 0, 0], R[a, 0, 1], R[a, 0, 2], R[a, 1, 0], R[a, 1, 1], R[a, 1, 2],
+            R[a, 2, 0], R[a, 2, 1], R[a, 2, 2])
+        R[a, 0, 0] = n00
+        R[a, 0, 1] = n01
+        R[a, 0, 2] = n02
+        R[a, 1, 0] = n10
+        R[a, 1, 1] = n11
+        R[a, 1, 2] = n12
+        R[a, 2, 0] = n20
+        R[a, 2, 1] = n21
+        R[a, 2, 2] = n22
+        N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
+        d[a, 0] = n00 * N0a0 + n01 * N0a1 + n02 * N0a2
+        d[a, 1] = n10 * N0a0 + n11 * N0a1 + n12 * N0a2
+        d[a, 2] = n20 * N0a0 + n21 * N0a1 + n22 * N0a2
+
+
+_update_parallel, _update_serial = _twins(_update_loop)
+
+
+@njit(cache=True)
 def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
     """x_{n+1} = x_n + dt v_{n+1/2};  R_{n+1} = exp(dt omega) R_n;  d = R N0 (Eqs. 24-25).
 
     The angular velocity is the axis of its own increment, so the transport W(dtheta) of
     Eq. (24) leaves it unchanged: W(theta) theta = theta.
     """
-    n = x.shape[0]
-    for a in prange(n):
-        for k in range(3):
-            x[a, k] += dt * v_new[a, k]
-        dR = rodrigues(dt * omega_new[a, 0], dt * omega_new[a, 1], dt * omega_new[a, 2])
-        Rn = dR @ R[a]
-        R[a] = Rn
-        for k in range(3):
-            d[a, k] = Rn[k, 0] * N0[a, 0] + Rn[k, 1] * N0[a, 1] + Rn[k, 2] * N0[a, 2]
+    if _serial(x.shape[0]):
+        _update_serial(dt, N0, x, v_new, omega_new, R, d)
+    else:
+        _update_parallel(dt, N0, x, v_new, omega_new, R, d)
 
 
-@njit(cache=True, parallel=True)
-def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
-    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised.
-
-    The filter is a rotation of the director; the work it does against the internal moments
-    (energy it removes) is returned per particle in ``work``.
-    """
+def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work):
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
@@ -382,8 +535,8 @@ def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
         s0 = ws * d[a, 0]
         s1 = ws * d[a, 1]
         s2 = ws * d[a, 2]
-        for p in range(ptr[a], ptr[a + 1]):
-            b = idx[p]
+        for p in range(_U(ptr[a]), _U(ptr[a + 1])):
+            b = _U(idx[p])
             w = wk[p] * area[b]
             s0 += w * d[b, 0]
             s1 += w * d[b, 1]
@@ -399,6 +552,10 @@ def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
         d_tmp[a, 0] = n0 / nn
         d_tmp[a, 1] = n1 / nn
         d_tmp[a, 2] = n2 / nn
+
+
+def _filter_rotate_loop(rot_free, N0, R, d, d_tmp, tau, work):
+    n = d.shape[0]
     for a in prange(n):
         if not rot_free[a]:
             continue
@@ -412,17 +569,48 @@ def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
         ang = math.asin(min(1.0, sn))
         t0, t1, t2 = ang * c0 / sn, ang * c1 / sn, ang * c2 / sn
         work[a] = tau[a, 0] * t0 + tau[a, 1] * t1 + tau[a, 2] * t2
-        Rn = rodrigues(t0, t1, t2) @ R[a]
-        R[a] = Rn
-        for k in range(3):
-            d[a, k] = Rn[k, 0] * N0[a, 0] + Rn[k, 1] * N0[a, 1] + Rn[k, 2] * N0[a, 2]
+        n00, n01, n02, n10, n11, n12, n20, n21, n22 = _rotated(
+            t0, t1, t2, R[a, 0, 0], R[a, 0, 1], R[a, 0, 2], R[a, 1, 0], R[a, 1, 1], R[a, 1, 2],
+            R[a, 2, 0], R[a, 2, 1], R[a, 2, 2])
+        R[a, 0, 0] = n00
+        R[a, 0, 1] = n01
+        R[a, 0, 2] = n02
+        R[a, 1, 0] = n10
+        R[a, 1, 1] = n11
+        R[a, 1, 2] = n12
+        R[a, 2, 0] = n20
+        R[a, 2, 1] = n21
+        R[a, 2, 2] = n22
+        N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
+        d[a, 0] = n00 * N0a0 + n01 * N0a1 + n02 * N0a2
+        d[a, 1] = n10 * N0a0 + n11 * N0a1 + n12 * N0a2
+        d[a, 2] = n20 * N0a0 + n21 * N0a1 + n22 * N0a2
+
+
+_filter_average_parallel, _filter_average_serial = _twins(_filter_average_loop)
+_filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 
 @njit(cache=True)
-def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
-                       pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
-                       amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
-    """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
+def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
+    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised.
+
+    The filter is a rotation of the director; the work it does against the internal moments
+    (energy it removes) is returned per particle in ``work``.
+    """
+    if _serial(d.shape[0]):
+        _filter_average_serial(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work)
+        _filter_rotate_serial(rot_free, N0, R, d, d_tmp, tau, work)
+    else:
+        _filter_average_parallel(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work)
+        _filter_rotate_parallel(rot_free, N0, R, d, d_tmp, tau, work)
+
+
+@njit(cache=True)
+def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
+               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel):
+    """_apply_constraints with caller-provided scratch arrays basis (4, 3) and Rrel (3, 3)."""
     n = x.shape[0]
     for a in range(n):
         for k in range(3):
@@ -437,29 +625,36 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
                 reac_m[a, k] = -inertia[a] * omega_new[a, k] / dt
                 omega_new[a, k] = 0.0
         elif mode == 1:  # rotation about one or two axes fixed: Gram-Schmidt on {d, e1, e2}
-            b0 = np.empty((4, 3))
             nb = 0
             for j in range(-1, rot_naxes[a]):
-                e = np.empty(3)
                 if j < 0:
-                    e[:] = d[a]
-                elif rot_material[a, j]:
-                    e[:] = R[a] @ rot_axes[a, j]
+                    e0, e1, e2 = d[a, 0], d[a, 1], d[a, 2]
+                elif rot_material[a, j]:  # e = R_a axis
+                    u0, u1, u2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
+                    e0 = R[a, 0, 0] * u0 + R[a, 0, 1] * u1 + R[a, 0, 2] * u2
+                    e1 = R[a, 1, 0] * u0 + R[a, 1, 1] * u1 + R[a, 1, 2] * u2
+                    e2 = R[a, 2, 0] * u0 + R[a, 2, 1] * u1 + R[a, 2, 2] * u2
                 else:
-                    e[:] = rot_axes[a, j]
+                    e0, e1, e2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
                 for i in range(nb):
-                    e -= (e @ b0[i]) * b0[i]
-                ne = math.sqrt(e @ e)
+                    c = e0 * basis[i, 0] + e1 * basis[i, 1] + e2 * basis[i, 2]
+                    e0 -= c * basis[i, 0]
+                    e1 -= c * basis[i, 1]
+                    e2 -= c * basis[i, 2]
+                ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
                 if ne > 1e-10:
-                    b0[nb] = e / ne
+                    basis[nb, 0] = e0 / ne
+                    basis[nb, 1] = e1 / ne
+                    basis[nb, 2] = e2 / ne
                     nb += 1
             for k in range(3):
                 reac_m[a, k] = 0.0
             for i in range(1, nb):
-                w = omega_new[a] @ b0[i]
+                w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
+                     + omega_new[a, 2] * basis[i, 2])
                 for k in range(3):
-                    reac_m[a, k] -= inertia[a] * w * b0[i, k] / dt
-                    omega_new[a, k] -= w * b0[i, k]
+                    reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
+                    omega_new[a, k] -= w * basis[i, k]
     for j in range(len(pt_p)):  # prescribed displacements
         a = pt_p[j]
         k = pt_c[j]
@@ -470,11 +665,25 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
     for j in range(len(pr_p)):  # prescribed rotations (total rotation vector, global axes)
         a = pr_p[j]
         s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, pr_amp[j], t_next)
-        Rt = rodrigues(s * pr_vec[j, 0], s * pr_vec[j, 1], s * pr_vec[j, 2])
-        ph0, ph1, ph2 = rotation_vector(Rt @ R[a].T)
+        (Rrel[0, 0], Rrel[0, 1], Rrel[0, 2], Rrel[1, 0], Rrel[1, 1], Rrel[1, 2], Rrel[2, 0],
+         Rrel[2, 1], Rrel[2, 2]) = _rotated(  # Rt R_a^T
+            s * pr_vec[j, 0], s * pr_vec[j, 1], s * pr_vec[j, 2], R[a, 0, 0], R[a, 1, 0],
+            R[a, 2, 0], R[a, 0, 1], R[a, 1, 1], R[a, 2, 1], R[a, 0, 2], R[a, 1, 2], R[a, 2, 2])
+        ph0, ph1, ph2 = rotation_vector(Rrel)
         for k, ph in enumerate((ph0, ph1, ph2)):
             reac_m[a, k] = inertia[a] * (ph / dt - omega_new[a, k]) / dt
             omega_new[a, k] = ph / dt
+
+
+@njit(cache=True)
+def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
+                       pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
+                       amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
+    """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
+    _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
+               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, np.empty((4, 3)),
+               np.empty((3, 3)))
 
 
 @njit(cache=True)
@@ -494,6 +703,8 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
     """
     n = x.shape[0]
     rot_free = rot_mode == 0
+    basis = np.empty((4, 3))  # scratch of the constraint step
+    Rrel = np.empty((3, 3))
     for _ in range(nsteps):
         f_ext[:] = 0.0
         for j in range(len(ld_p)):
@@ -502,10 +713,9 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
                 f_ext[ld_p[j], k] += s * ld_vec[j, k]
         _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v,
                               omega, v_new, omega_new)
-        _apply_constraints(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
-                           pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec,
-                           pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f,
-                           reac_m)
+        _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
+                   rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+                   amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
         # energy accounting with v_n = (v_{n-1/2} + v_{n+1/2})/2: exact for the kinetic energy
         w_ext = 0.0
         d_visc = 0.0

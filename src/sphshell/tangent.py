@@ -47,7 +47,6 @@ import scipy.sparse as sp
 from numba import njit, prange
 
 from .explicit import Mechanics, Workspace, internal_forces
-from .material import bending_stiffness, membrane_stiffness
 
 __all__ = ["rotation_axes", "rodrigues_array", "apply_increment", "generalized_forces",
            "tangent_stiffness", "tangent_and_forces", "director_gradient"]
@@ -160,217 +159,126 @@ def generalized_forces(mech: Mechanics, x, d, axes) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # local Hessians
 # --------------------------------------------------------------------------------------------
-def _local_transform(K):
-    """T (n, 8, 8): local strains (Eq. 18) from the covariant ones [e00 e11 e01 k.. c0 c1]."""
-    n = len(K)
-    K00, K01, K10, K11 = K[:, 0, 0], K[:, 0, 1], K[:, 1, 0], K[:, 1, 1]
-    L = np.zeros((n, 3, 3))
-    L[:, 0] = np.stack([K00 ** 2, K10 ** 2, 2 * K00 * K10], 1)
-    L[:, 1] = np.stack([K01 ** 2, K11 ** 2, 2 * K01 * K11], 1)
-    L[:, 2] = np.stack([K00 * K01, K10 * K11, K00 * K11 + K10 * K01], 1)
-    T = np.zeros((n, 8, 8))
-    T[:, 0:3, 0:3] = L
-    T[:, 3:6, 3:6] = L
-    T[:, 6, 6], T[:, 6, 7] = K00, K10
-    T[:, 7, 6], T[:, 7, 7] = K01, K11
-    return T
-
-
-def _local_material(mat, thick):
-    n = len(thick)
-    nu = mat.nu
-    C = np.zeros((n, 8, 8))
-    base = np.array([[1.0, nu, 0.0], [nu, 1.0, 0.0], [0.0, 0.0, 2.0 * (1.0 - nu)]])
-    C[:, 0:3, 0:3] = membrane_stiffness(mat.E, nu, thick)[:, None, None] * base
-    C[:, 3:6, 3:6] = bending_stiffness(mat.E, nu, thick)[:, None, None] * base
-    cs = mat.shear_factor * mat.E / (2.0 * (1.0 + nu)) * thick
-    C[:, 6, 6] = C[:, 7, 7] = cs
-    return C
-
-
-def _local_hessians(mech: Mechanics, ws: Workspace, d):
-    """H_a (n, 15, 15) of A_a w_a in z_a = (a1, a2, d1, d2, d), and sigma (n, 8)."""
-    m = mech.model
-    n = m.n
-    a1, a2 = ws.grad_x[:, :, 0], ws.grad_x[:, :, 1]
-    d1, d2 = ws.grad_d[:, :, 0], ws.grad_d[:, :, 1]
-    B = np.zeros((n, 8, 15))
-    B[:, 0, 0:3] = a1
-    B[:, 1, 3:6] = a2
-    B[:, 2, 0:3] = 0.5 * a2
-    B[:, 2, 3:6] = 0.5 * a1
-    B[:, 3, 0:3] = d1
-    B[:, 3, 6:9] = a1
-    B[:, 4, 3:6] = d2
-    B[:, 4, 9:12] = a2
-    B[:, 5, 0:3] = 0.5 * d2
-    B[:, 5, 3:6] = 0.5 * d1
-    B[:, 5, 6:9] = 0.5 * a2
-    B[:, 5, 9:12] = 0.5 * a1
-    B[:, 6, 0:3] = d
-    B[:, 6, 12:15] = a1
-    B[:, 7, 3:6] = d
-    B[:, 7, 12:15] = a2
-    T = _local_transform(m.to_local)
-    C = _local_material(m.material, m.thickness)
-    Ccov = np.einsum("nki,nkl,nlj->nij", T, C, T)
-    sig = np.einsum("nki,nk->ni", T, np.einsum("nkl,nl->nk", C, ws.strains))  # dw/de (covariant)
-    H = np.einsum("nki,nkl,nlj->nij", B, Ccov, B)
-    s0, s1, s2, s3, s4, s5, s6, s7 = sig.T
-    z = np.zeros(n)
-    Sg = np.stack([np.stack([s0, 0.5 * s2, s3, 0.5 * s5, s6], 1),
-                   np.stack([0.5 * s2, s1, 0.5 * s5, s4, s7], 1),
-                   np.stack([s3, 0.5 * s5, z, z, z], 1),
-                   np.stack([0.5 * s5, s4, z, z, z], 1),
-                   np.stack([s6, s7, z, z, z], 1)], 1)
-    H += np.einsum("nuv,ij->nuivj", Sg, np.eye(3)).reshape(n, 15, 15)
-    H *= m.areas[:, None, None]
-    return np.ascontiguousarray(H), sig
-
-
-def _hourglass_blocks(mech: Mechanics):
-    """Hessian of Pi_hg in y = (x_a, a1_a, a2_a, d_a): diagonal (n, 4, 4) and pair (npairs, 4, 4)
-    scalar blocks (each acting as (x) I_3), block (a, b) of pair p = (a, b) in Hyo[p]."""
-    m = mech.model
-    nb = m.neighbours
-    n, npairs = m.n, len(nb.idx)
-    k = mech.hourglass * mech.khg
-    c = m.pair_coords
-    r = m.pair_coords[nb.rev]
-    UF = np.concatenate([-np.ones((npairs, 1)), -0.5 * c], axis=1)  # on y_a of term (a, b)
-    US = np.concatenate([np.ones((npairs, 1)), 0.5 * r], axis=1)  # on y_b of term (a, b)
-    S = sp.csr_matrix((np.ones(npairs), np.arange(npairs), nb.ptr), shape=(n, npairs))
-    FF = (k[:, None, None] * UF[:, :, None] * UF[:, None, :]).reshape(npairs, 16)
-    SS = (k[:, None, None] * US[:, :, None] * US[:, None, :]).reshape(npairs, 16)
-    Hyd = (S @ FF + S @ SS[nb.rev]).reshape(n, 4, 4)  # terms owned by a, and terms (b, a)
-    FS = k[:, None, None] * UF[:, :, None] * US[:, None, :]
-    Hyo = FS + np.transpose(FS[nb.rev], (0, 2, 1))
-    return np.ascontiguousarray(Hyd), np.ascontiguousarray(Hyo)
-
-
-# --------------------------------------------------------------------------------------------
-# compiled assembly
-# --------------------------------------------------------------------------------------------
 @njit(cache=True, parallel=True)
-def _assemble_blocks(nchunk, ptr, idx, rev, G, gsum, H, Tv, Gd, hg, Hyd, Hyo, rptr, rcol, out):
-    """5 x 5 blocks on the 2-ring: material + initial stress, director geometric term, and the
-    hourglass blocks that involve rotations. Row-wise gather (no race between chunks)."""
+def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, H):
+    """H_a (n, 15, 15): Hessian of A_a w_a in z_a = (a1, a2, d1, d2, d), material + initial
+    stress. Covariant strains e = [eps00 eps11 eps01 kap00 kap11 kap01 gam0 gam1] (kinematics),
+    local ones l = T e (Eq. 18), w = 1/2 l^T C l; H = A (B^T T^T C T B + sum_k sigma_k d2e_k),
+    sigma = T^T C l = dw/de."""
+    n = d.shape[0]
+    for a in prange(n):
+        B = np.zeros((8, 15))
+        for m in range(3):
+            a1 = grad_x[a, m, 0]
+            a2 = grad_x[a, m, 1]
+            d1 = grad_d[a, m, 0]
+            d2 = grad_d[a, m, 1]
+            dd = d[a, m]
+            B[0, m] = a1
+            B[1, 3 + m] = a2
+            B[2, m] = 0.5 * a2
+            B[2, 3 + m] = 0.5 * a1
+            B[3, m] = d1
+            B[3, 6 + m] = a1
+            B[4, 3 + m] = d2
+            B[4, 9 + m] = a2
+            B[5, m] = 0.5 * d2
+            B[5, 3 + m] = 0.5 * d1
+            B[5, 6 + m] = 0.5 * a2
+            B[5, 9 + m] = 0.5 * a1
+            B[6, m] = dd
+            B[6, 12 + m] = a1
+            B[7, 3 + m] = dd
+            B[7, 12 + m] = a2
+        K00, K01, K10, K11 = Kl[a, 0, 0], Kl[a, 0, 1], Kl[a, 1, 0], Kl[a, 1, 1]
+        T = np.zeros((8, 8))
+        for o in (0, 3):  # membrane and bending: l = K^T e K (to_local_tensor)
+            T[o, o], T[o, o + 1], T[o, o + 2] = K00 * K00, K10 * K10, 2.0 * K00 * K10
+            T[o + 1, o], T[o + 1, o + 1], T[o + 1, o + 2] = K01 * K01, K11 * K11, 2.0 * K01 * K11
+            T[o + 2, o], T[o + 2, o + 1], T[o + 2, o + 2] = K00 * K01, K10 * K11, K00 * K11 + K10 * K01
+        T[6, 6], T[6, 7], T[7, 6], T[7, 7] = K00, K10, K01, K11
+        t = thick[a]
+        C = np.zeros((8, 8))
+        for o, stiff in ((0, E * t / (1.0 - nu * nu)), (3, E * t ** 3 / (12.0 * (1.0 - nu * nu)))):
+            C[o, o] = C[o + 1, o + 1] = stiff
+            C[o, o + 1] = C[o + 1, o] = stiff * nu
+            C[o + 2, o + 2] = stiff * 2.0 * (1.0 - nu)
+        C[6, 6] = C[7, 7] = kshear * E / (2.0 * (1.0 + nu)) * t
+        CT = C @ T
+        Cc = np.zeros((8, 8))
+        sig = np.zeros(8)
+        for i in range(8):
+            s = 0.0
+            for k in range(8):
+                s += C[i, k] * strains[a, k]
+            for j in range(8):
+                sig[j] += T[i, j] * s
+            for j in range(8):
+                v = 0.0
+                for k in range(8):
+                    v += T[k, i] * CT[k, j]
+                Cc[i, j] = v
+        CB = Cc @ B
+        A = area[a]
+        for r in range(15):
+            for c in range(15):
+                v = 0.0
+                for i in range(8):
+                    v += B[i, r] * CB[i, c]
+                H[a, r, c] = A * v
+        s0, s1, s2, s3, s4, s5, s6, s7 = (sig[0], sig[1], sig[2], sig[3], sig[4], sig[5],
+                                          sig[6], sig[7])
+        for m in range(3):  # sum_k sigma_k d2e_k/dz2 = S (x) I_3
+            H[a, m, m] += A * s0
+            H[a, 3 + m, 3 + m] += A * s1
+            H[a, m, 3 + m] += A * 0.5 * s2
+            H[a, 3 + m, m] += A * 0.5 * s2
+            H[a, m, 6 + m] += A * s3
+            H[a, 6 + m, m] += A * s3
+            H[a, 3 + m, 9 + m] += A * s4
+            H[a, 9 + m, 3 + m] += A * s4
+            H[a, m, 9 + m] += A * 0.5 * s5
+            H[a, 9 + m, m] += A * 0.5 * s5
+            H[a, 3 + m, 6 + m] += A * 0.5 * s5
+            H[a, 6 + m, 3 + m] += A * 0.5 * s5
+            H[a, m, 12 + m] += A * s6
+            H[a, 12 + m, m] += A * s6
+            H[a, 3 + m, 12 + m] += A * s7
+            H[a, 12 + m, 3 + m] += A * s7
+
+
+@njit(cache=True, parallel=True)
+def _hourglass_blocks(ptr, rev, coef, k, Hyd, Hyo):
+    """Hessian of Pi_hg in y = (x_a, a1_a, a2_a, d_a), scalar blocks acting as (x) I_3:
+    diagonal Hyd (n, 4, 4) and, for pair p = (a, b), the block (a, b) in Hyo[p].
+
+    Term (a, b): e = u_F . y_a + u_S . y_b, u_F = (-1, -c_ab/2), u_S = (1, c_ba/2)."""
     n = ptr.shape[0] - 1
-    for ch in prange(nchunk):
-        slot = np.full(n, -1, np.int64)
-        L = np.empty((5, 15))
-        Ld = np.empty((3, 15))
-        for b in range(ch * n // nchunk, (ch + 1) * n // nchunk):
-            for s in range(rptr[b], rptr[b + 1]):
-                slot[rcol[s]] = s
-            # --- particle energies A_a w_a, a in {b} u N(b): K_bc += J_ab^T H_a J_ac T_c
-            for j in range(ptr[b] - 1, ptr[b + 1]):
-                if j < ptr[b]:
-                    a = b
-                    w0 = -gsum[b, 0]
-                    w1 = -gsum[b, 1]
-                    sa = 1.0
-                else:
-                    a = idx[j]
-                    q = rev[j]
-                    w0 = G[q, 0]
-                    w1 = G[q, 1]
-                    sa = 0.0
-                for col in range(15):
-                    for mm in range(3):
-                        L[mm, col] = w0 * H[a, mm, col] + w1 * H[a, 3 + mm, col]
-                        Ld[mm, col] = (w0 * H[a, 6 + mm, col] + w1 * H[a, 9 + mm, col]
-                                       + sa * H[a, 12 + mm, col])
-                    for kk in range(2):
-                        L[3 + kk, col] = (Tv[b, kk, 0] * Ld[0, col] + Tv[b, kk, 1] * Ld[1, col]
-                                          + Tv[b, kk, 2] * Ld[2, col])
-                for i in range(ptr[a] - 1, ptr[a + 1]):
-                    if i < ptr[a]:
-                        c = a
-                        v0 = -gsum[a, 0]
-                        v1 = -gsum[a, 1]
-                        sc = 1.0
-                    else:
-                        c = idx[i]
-                        v0 = G[i, 0]
-                        v1 = G[i, 1]
-                        sc = 0.0
-                    s = slot[c]
-                    for r in range(5):
-                        out[s, r, 0] += v0 * L[r, 0] + v1 * L[r, 3]
-                        out[s, r, 1] += v0 * L[r, 1] + v1 * L[r, 4]
-                        out[s, r, 2] += v0 * L[r, 2] + v1 * L[r, 5]
-                        z0 = v0 * L[r, 6] + v1 * L[r, 9] + sc * L[r, 12]
-                        z1 = v0 * L[r, 7] + v1 * L[r, 10] + sc * L[r, 13]
-                        z2 = v0 * L[r, 8] + v1 * L[r, 11] + sc * L[r, 14]
-                        out[s, r, 3] += z0 * Tv[c, 0, 0] + z1 * Tv[c, 0, 1] + z2 * Tv[c, 0, 2]
-                        out[s, r, 4] += z0 * Tv[c, 1, 0] + z1 * Tv[c, 1, 1] + z2 * Tv[c, 1, 2]
-            # --- director rotation: (dPi/dd_b) . d^2 d_b / dtheta^2
-            s = slot[b]
-            for kk in range(2):
-                for ll in range(2):
-                    out[s, 3 + kk, 3 + ll] += Gd[b, kk, ll]
-            if hg:
-                # (x_b, theta_c): sum_{a in S_b} sum_{c in S_a} (w^_ab . Hy_ac[0:3, 3]) t_c
-                for j in range(ptr[b] - 1, ptr[b + 1]):
-                    if j < ptr[b]:
-                        a = b
-                        u0, u1, u2 = 1.0, -gsum[b, 0], -gsum[b, 1]
-                    else:
-                        a = idx[j]
-                        q = rev[j]
-                        u0, u1, u2 = 0.0, G[q, 0], G[q, 1]
-                    for i in range(ptr[a] - 1, ptr[a + 1]):
-                        if i < ptr[a]:
-                            c = a
-                            coef = u0 * Hyd[a, 0, 3] + u1 * Hyd[a, 1, 3] + u2 * Hyd[a, 2, 3]
-                        else:
-                            c = idx[i]
-                            coef = u0 * Hyo[i, 0, 3] + u1 * Hyo[i, 1, 3] + u2 * Hyo[i, 2, 3]
-                        s = slot[c]
-                        for mm in range(3):
-                            out[s, mm, 3] += coef * Tv[c, 0, mm]
-                            out[s, mm, 4] += coef * Tv[c, 1, mm]
-                # (theta_b, x_c): sum_{a in S_b} sum_{c in S_a} t_b (Hy_ba[3, 0:3] . w^_ac)
-                for j in range(ptr[b] - 1, ptr[b + 1]):
-                    if j < ptr[b]:
-                        a = b
-                        h0, h1, h2 = Hyd[b, 3, 0], Hyd[b, 3, 1], Hyd[b, 3, 2]
-                    else:
-                        a = idx[j]
-                        h0, h1, h2 = Hyo[j, 3, 0], Hyo[j, 3, 1], Hyo[j, 3, 2]
-                    for i in range(ptr[a] - 1, ptr[a + 1]):
-                        if i < ptr[a]:
-                            c = a
-                            coef = h0 - h1 * gsum[a, 0] - h2 * gsum[a, 1]
-                        else:
-                            c = idx[i]
-                            coef = h1 * G[i, 0] + h2 * G[i, 1]
-                        s = slot[c]
-                        for mm in range(3):
-                            out[s, 3, mm] += coef * Tv[b, 0, mm]
-                            out[s, 4, mm] += coef * Tv[b, 1, mm]
-                # (theta_b, theta_c): Hy_bc[3, 3] t_b . t_c
-                for j in range(ptr[b] - 1, ptr[b + 1]):
-                    if j < ptr[b]:
-                        c = b
-                        coef = Hyd[b, 3, 3]
-                    else:
-                        c = idx[j]
-                        coef = Hyo[j, 3, 3]
-                    s = slot[c]
-                    for kk in range(2):
-                        for ll in range(2):
-                            out[s, 3 + kk, 3 + ll] += coef * (
-                                Tv[b, kk, 0] * Tv[c, ll, 0] + Tv[b, kk, 1] * Tv[c, ll, 1]
-                                + Tv[b, kk, 2] * Tv[c, ll, 2])
-            for s in range(rptr[b], rptr[b + 1]):
-                slot[rcol[s]] = -1
+    for a in prange(n):
+        uf = np.empty(4)
+        us = np.empty(4)
+        for i in range(4):
+            for j in range(4):
+                Hyd[a, i, j] = 0.0
+        for p in range(ptr[a], ptr[a + 1]):
+            q = rev[p]
+            uf[0] = -1.0
+            us[0] = 1.0
+            for i in range(3):
+                uf[1 + i] = -0.5 * coef[p, i]
+                us[1 + i] = 0.5 * coef[q, i]
+            # term q = (b, a) has u_F = -us and u_S = -uf: both terms give the same quadratic
+            kk = k[p] + k[q]
+            for i in range(4):
+                for j in range(4):
+                    Hyd[a, i, j] += kk * uf[i] * uf[j]
+                    Hyo[p, i, j] = kk * uf[i] * us[j]
 
 
 @njit(cache=True, parallel=True)
 def _hourglass_stage_a(nchunk, ptr, idx, G, gsum, Hyd, Hyo, rptr2, rcol2, Y):
-    """Y[a, c] = sum_{b in S_a} Hy_ab[0:3, 0:3] w^_bc  (3-vectors on the 2-ring of a)."""
+    """Y[a, c] = sum_{b in S_a} Hy_ab[0:3, 0:3] w^_bc  (3-vectors on the 2-ring of a), with
+    w^_bc = (delta_bc, w_bc) the weights of x_c in (x_b, a1_b, a2_b)."""
     n = ptr.shape[0] - 1
     for ch in prange(nchunk):
         slot = np.full(n, -1, np.int64)
@@ -378,6 +286,7 @@ def _hourglass_stage_a(nchunk, ptr, idx, G, gsum, Hyd, Hyo, rptr2, rcol2, Y):
         for a in range(ch * n // nchunk, (ch + 1) * n // nchunk):
             for s in range(rptr2[a], rptr2[a + 1]):
                 slot[rcol2[s]] = s
+                Y[s, 0] = Y[s, 1] = Y[s, 2] = 0.0
             for j in range(ptr[a] - 1, ptr[a + 1]):
                 if j < ptr[a]:
                     b = a
@@ -404,26 +313,182 @@ def _hourglass_stage_a(nchunk, ptr, idx, G, gsum, Hyd, Hyo, rptr2, rcol2, Y):
 
 
 @njit(cache=True, parallel=True)
-def _hourglass_stage_b(nchunk, ptr, idx, rev, G, gsum, rptr2, rcol2, Y, rptr3, rcol3, out):
-    """A[c, c'] = sum_{a in S_c} w^_ac . Y[a, c']  (scalar, 3-ring)."""
+def _fill(nchunk, ptr, idx, rev, G, gsum, H, Tv, Gd, hg, Hyd, Hyo, Y, rptr2, rcol2, rptr3,
+          rcol3, indptr, indices, data):
+    """Rows of the tangent (CSR, sorted), particle by particle (row-wise gather, no race).
+
+    Per row particle b: 5 x 5 blocks on its 2-ring (material + initial stress of the particle
+    energies, director geometric term, hourglass blocks with rotations) and the scalar
+    hourglass translation coupling on its 3-ring, then written out in column order."""
     n = ptr.shape[0] - 1
+    max2 = 0
+    max3 = 0
+    for b in range(n):
+        max2 = max(max2, rptr2[b + 1] - rptr2[b])
+        max3 = max(max3, rptr3[b + 1] - rptr3[b])
     for ch in prange(nchunk):
         slot = np.full(n, -1, np.int64)
-        for c in range(ch * n // nchunk, (ch + 1) * n // nchunk):
-            for s in range(rptr3[c], rptr3[c + 1]):
-                slot[rcol3[s]] = s
-            for j in range(ptr[c] - 1, ptr[c + 1]):
-                if j < ptr[c]:
-                    a = c
-                    u0, u1, u2 = 1.0, -gsum[c, 0], -gsum[c, 1]
+        slot3 = np.full(n, -1, np.int64)
+        loc = np.empty((max2, 5, 5))
+        a3 = np.empty(max3)
+        L = np.empty((5, 15))
+        Ld = np.empty((3, 15))
+        for b in range(ch * n // nchunk, (ch + 1) * n // nchunk):
+            o2 = rptr2[b]
+            n2 = rptr2[b + 1] - o2
+            for s in range(n2):
+                slot[rcol2[o2 + s]] = s
+                for r in range(5):
+                    for t in range(5):
+                        loc[s, r, t] = 0.0
+            # --- particle energies A_a w_a, a in {b} u N(b): K_bc += J_ab^T H_a J_ac T_c
+            for j in range(ptr[b] - 1, ptr[b + 1]):
+                if j < ptr[b]:
+                    a = b
+                    w0 = -gsum[b, 0]
+                    w1 = -gsum[b, 1]
+                    sa = 1.0
                 else:
                     a = idx[j]
                     q = rev[j]
-                    u0, u1, u2 = 0.0, G[q, 0], G[q, 1]
-                for s2 in range(rptr2[a], rptr2[a + 1]):
-                    out[slot[rcol2[s2]]] += u0 * Y[s2, 0] + u1 * Y[s2, 1] + u2 * Y[s2, 2]
-            for s in range(rptr3[c], rptr3[c + 1]):
-                slot[rcol3[s]] = -1
+                    w0 = G[q, 0]
+                    w1 = G[q, 1]
+                    sa = 0.0
+                for col in range(15):
+                    for m in range(3):
+                        L[m, col] = w0 * H[a, m, col] + w1 * H[a, 3 + m, col]
+                        Ld[m, col] = (w0 * H[a, 6 + m, col] + w1 * H[a, 9 + m, col]
+                                      + sa * H[a, 12 + m, col])
+                    for kk in range(2):
+                        L[3 + kk, col] = (Tv[b, kk, 0] * Ld[0, col] + Tv[b, kk, 1] * Ld[1, col]
+                                          + Tv[b, kk, 2] * Ld[2, col])
+                for i in range(ptr[a] - 1, ptr[a + 1]):
+                    if i < ptr[a]:
+                        c = a
+                        v0 = -gsum[a, 0]
+                        v1 = -gsum[a, 1]
+                        sc = 1.0
+                    else:
+                        c = idx[i]
+                        v0 = G[i, 0]
+                        v1 = G[i, 1]
+                        sc = 0.0
+                    s = slot[c]
+                    for r in range(5):
+                        loc[s, r, 0] += v0 * L[r, 0] + v1 * L[r, 3]
+                        loc[s, r, 1] += v0 * L[r, 1] + v1 * L[r, 4]
+                        loc[s, r, 2] += v0 * L[r, 2] + v1 * L[r, 5]
+                        z0 = v0 * L[r, 6] + v1 * L[r, 9] + sc * L[r, 12]
+                        z1 = v0 * L[r, 7] + v1 * L[r, 10] + sc * L[r, 13]
+                        z2 = v0 * L[r, 8] + v1 * L[r, 11] + sc * L[r, 14]
+                        loc[s, r, 3] += z0 * Tv[c, 0, 0] + z1 * Tv[c, 0, 1] + z2 * Tv[c, 0, 2]
+                        loc[s, r, 4] += z0 * Tv[c, 1, 0] + z1 * Tv[c, 1, 1] + z2 * Tv[c, 1, 2]
+            # --- director rotation: (dPi/dd_b) . d^2 d_b / dtheta^2
+            s = slot[b]
+            for kk in range(2):
+                for ll in range(2):
+                    loc[s, 3 + kk, 3 + ll] += Gd[b, kk, ll]
+            o3 = rptr3[b]
+            n3 = rptr3[b + 1] - o3
+            if hg:
+                # (x_b, theta_c): sum_{a in S_b} sum_{c in S_a} (w^_ab . Hy_ac[0:3, 3]) t_c
+                for j in range(ptr[b] - 1, ptr[b + 1]):
+                    if j < ptr[b]:
+                        a = b
+                        u0, u1, u2 = 1.0, -gsum[b, 0], -gsum[b, 1]
+                    else:
+                        a = idx[j]
+                        q = rev[j]
+                        u0, u1, u2 = 0.0, G[q, 0], G[q, 1]
+                    for i in range(ptr[a] - 1, ptr[a + 1]):
+                        if i < ptr[a]:
+                            c = a
+                            coef = u0 * Hyd[a, 0, 3] + u1 * Hyd[a, 1, 3] + u2 * Hyd[a, 2, 3]
+                        else:
+                            c = idx[i]
+                            coef = u0 * Hyo[i, 0, 3] + u1 * Hyo[i, 1, 3] + u2 * Hyo[i, 2, 3]
+                        s = slot[c]
+                        for m in range(3):
+                            loc[s, m, 3] += coef * Tv[c, 0, m]
+                            loc[s, m, 4] += coef * Tv[c, 1, m]
+                # (theta_b, x_c): sum_{a in S_b} sum_{c in S_a} t_b (Hy_ba[3, 0:3] . w^_ac)
+                for j in range(ptr[b] - 1, ptr[b + 1]):
+                    if j < ptr[b]:
+                        a = b
+                        h0, h1, h2 = Hyd[b, 3, 0], Hyd[b, 3, 1], Hyd[b, 3, 2]
+                    else:
+                        a = idx[j]
+                        h0, h1, h2 = Hyo[j, 3, 0], Hyo[j, 3, 1], Hyo[j, 3, 2]
+                    for i in range(ptr[a] - 1, ptr[a + 1]):
+                        if i < ptr[a]:
+                            c = a
+                            coef = h0 - h1 * gsum[a, 0] - h2 * gsum[a, 1]
+                        else:
+                            c = idx[i]
+                            coef = h1 * G[i, 0] + h2 * G[i, 1]
+                        s = slot[c]
+                        for m in range(3):
+                            loc[s, 3, m] += coef * Tv[b, 0, m]
+                            loc[s, 4, m] += coef * Tv[b, 1, m]
+                # (theta_b, theta_c): Hy_bc[3, 3] t_b . t_c
+                for j in range(ptr[b] - 1, ptr[b + 1]):
+                    if j < ptr[b]:
+                        c = b
+                        coef = Hyd[b, 3, 3]
+                    else:
+                        c = idx[j]
+                        coef = Hyo[j, 3, 3]
+                    s = slot[c]
+                    for kk in range(2):
+                        for ll in range(2):
+                            loc[s, 3 + kk, 3 + ll] += coef * (
+                                Tv[b, kk, 0] * Tv[c, ll, 0] + Tv[b, kk, 1] * Tv[c, ll, 1]
+                                + Tv[b, kk, 2] * Tv[c, ll, 2])
+                # (x_b, x_c') (x) I_3 on the 3-ring: sum_{a in S_b} w^_ab . Y[a, c']
+                for s in range(n3):
+                    slot3[rcol3[o3 + s]] = s
+                    a3[s] = 0.0
+                for j in range(ptr[b] - 1, ptr[b + 1]):
+                    if j < ptr[b]:
+                        a = b
+                        u0, u1, u2 = 1.0, -gsum[b, 0], -gsum[b, 1]
+                    else:
+                        a = idx[j]
+                        q = rev[j]
+                        u0, u1, u2 = 0.0, G[q, 0], G[q, 1]
+                    for s2 in range(rptr2[a], rptr2[a + 1]):
+                        a3[slot3[rcol2[s2]]] += u0 * Y[s2, 0] + u1 * Y[s2, 1] + u2 * Y[s2, 2]
+            # --- write the five rows of particle b in column order
+            for r in range(5):
+                pos = indptr[5 * b + r]
+                if hg and r < 3:
+                    i2 = 0
+                    for i3 in range(n3):
+                        c = rcol3[o3 + i3]
+                        if i2 < n2 and rcol2[o2 + i2] == c:
+                            for t in range(5):
+                                indices[pos] = 5 * c + t
+                                data[pos] = loc[i2, r, t]
+                                if t == r:
+                                    data[pos] += a3[i3]
+                                pos += 1
+                            i2 += 1
+                        else:
+                            indices[pos] = 5 * c + r
+                            data[pos] = a3[i3]
+                            pos += 1
+                else:
+                    for i2 in range(n2):
+                        c = rcol2[o2 + i2]
+                        for t in range(5):
+                            indices[pos] = 5 * c + t
+                            data[pos] = loc[i2, r, t]
+                            pos += 1
+            for s in range(n2):
+                slot[rcol2[o2 + s]] = -1
+            if hg:
+                for s in range(n3):
+                    slot3[rcol3[o3 + s]] = -1
 
 
 # --------------------------------------------------------------------------------------------
@@ -432,24 +497,24 @@ def _hourglass_stage_b(nchunk, ptr, idx, rev, G, gsum, rptr2, rcol2, Y, rptr3, r
 _PATTERNS: dict = {}
 
 
-def _patterns(model, rings3: bool):
-    """Block patterns: the 2-ring (and the 3-ring) of the neighbour graph, sorted CSR."""
+def _patterns(model):
+    """Particle-level patterns: the 2-ring and the 3-ring of the neighbour graph (sorted CSR)."""
     nb = model.neighbours
-    key = (id(model), rings3)
+    key = id(model)
     hit = _PATTERNS.get(key)
     if hit is not None and hit[0] is nb:
         return hit[1]
     n = model.n
-    A = sp.csr_matrix((np.ones(len(nb.idx), np.int8), nb.idx, nb.ptr), shape=(n, n))
-    A = (A + sp.identity(n, dtype=np.int8, format="csr")).astype(bool).astype(np.float32)
+    A = sp.csr_matrix((np.ones(len(nb.idx), np.float32), nb.idx, nb.ptr), shape=(n, n))
+    A = A + sp.identity(n, dtype=np.float32, format="csr")
+    A.data[:] = 1.0
     P2 = (A @ A).tocsr()
     P2.sort_indices()
-    out = [(P2.indptr.astype(np.int64), P2.indices.astype(np.int64))]
-    if rings3:
-        P3 = (P2 @ A).tocsr()
-        P3.sort_indices()
-        out.append((P3.indptr.astype(np.int64), P3.indices.astype(np.int64)))
-    if len(_PATTERNS) > 8:
+    P3 = (P2 @ A).tocsr()
+    P3.sort_indices()
+    out = (P2.indptr.astype(np.int64), P2.indices.astype(np.int64),
+           P3.indptr.astype(np.int64), P3.indices.astype(np.int64))
+    if len(_PATTERNS) >= 8:
         _PATTERNS.clear()
     _PATTERNS[key] = (nb, out)
     return out
@@ -467,44 +532,48 @@ def tangent_and_forces(mech: Mechanics, x, d, frames_now=None):
     m = mech.model
     nb = m.neighbours
     n = m.n
+    mat = m.material
     x = np.ascontiguousarray(x, float)
     d = np.ascontiguousarray(d, float)
     axes = _as_axes(m, d, frames_now)
     ws = internal_forces(mech, x, d)
     f = _forces_from_ws(ws, axes)
-    H, _ = _local_hessians(mech, ws, d)
+    H = np.empty((n, 15, 15))
+    _local_hessians(ws.grad_x, ws.grad_d, d, m.to_local, ws.strains, m.thickness, m.areas,
+                    mat.E, mat.nu, mat.shear_factor, H)
     h = director_gradient(mech, ws)
     Tv = np.ascontiguousarray(np.cross(axes, d[:, None, :]))  # t_k = e_k x d
-    # (dPi/dd) . 1/2 (e_i x (e_j x d) + e_j x (e_i x d))
+    # (dPi/dd) . 1/2 (e_i x (e_j x d) + e_j x (e_i x d)), general axes
     he = np.einsum("nk,nik->ni", h, axes)
     ed = np.einsum("nik,nk->ni", axes, d)
     ee = np.einsum("nik,njk->nij", axes, axes)
-    Gd = (0.5 * (ed[:, :, None] * he[:, None, :] + he[:, :, None] * ed[:, None, :])
-          - np.sum(h * d, axis=1)[:, None, None] * ee)
+    Gd = np.ascontiguousarray(0.5 * (ed[:, :, None] * he[:, None, :] + he[:, :, None] * ed[:, None, :])
+                              - np.sum(h * d, axis=1)[:, None, None] * ee)
     hg = mech.hourglass > 0.0
-    pats = _patterns(m, hg)
-    rptr2, rcol2 = pats[0]
-    if hg:
-        Hyd, Hyo = _hourglass_blocks(mech)
-    else:
-        Hyd, Hyo = np.zeros((n, 4, 4)), np.zeros((len(nb.idx), 4, 4))
+    rptr2, rcol2, rptr3, rcol3 = _patterns(m)
     nch = _nchunk(n)
-    blocks = np.zeros((len(rcol2), 5, 5))
-    _assemble_blocks(nch, nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, H, Tv,
-                     np.ascontiguousarray(Gd), hg, Hyd, Hyo, rptr2, rcol2, blocks)
-    K = sp.bsr_matrix((blocks, rcol2, rptr2), shape=(5 * n, 5 * n)).tocsr()
     if hg:
-        rptr3, rcol3 = pats[1]
-        Y = np.zeros((len(rcol2), 3))
+        Hyd = np.empty((n, 4, 4))
+        Hyo = np.empty((len(nb.idx), 4, 4))
+        _hourglass_blocks(nb.ptr, nb.rev, m.pair_coords, mech.hourglass * mech.khg, Hyd, Hyo)
+        Y = np.empty((len(rcol2), 3))
         _hourglass_stage_a(nch, nb.ptr, nb.idx, m.grad_weights, m.grad_weight_sums, Hyd, Hyo,
                            rptr2, rcol2, Y)
-        a3 = np.zeros(len(rcol3))
-        _hourglass_stage_b(nch, nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums,
-                           rptr2, rcol2, Y, rptr3, rcol3, a3)
-        A3 = sp.csr_matrix((a3, rcol3, rptr3), shape=(n, n))
-        E3 = sp.csr_matrix((np.ones(3), (np.arange(3), np.arange(3))), shape=(5, 5))
-        K = K + sp.kron(A3, E3, format="csr")
-    K.sort_indices()
+        n2, n3 = np.diff(rptr2), np.diff(rptr3)
+        rowlen = np.stack([5 * n2 + (n3 - n2)] * 3 + [5 * n2] * 2, axis=1).ravel()
+    else:
+        Hyd, Hyo, Y = np.zeros((1, 4, 4)), np.zeros((1, 4, 4)), np.zeros((1, 3))
+        rowlen = np.repeat(5 * np.diff(rptr2), 5)
+    indptr = np.zeros(5 * n + 1, np.int64)
+    np.cumsum(rowlen, out=indptr[1:])
+    nnz = int(indptr[-1])
+    itype = np.int32 if nnz < 2 ** 31 - 1 and 5 * n < 2 ** 31 - 1 else np.int64
+    indices = np.empty(nnz, itype)
+    data = np.empty(nnz)
+    _fill(nch, nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, H, Tv, Gd, hg, Hyd,
+          Hyo, Y, rptr2, rcol2, rptr3, rcol3, indptr, indices, data)
+    K = sp.csr_matrix((data, indices, indptr.astype(itype)), shape=(5 * n, 5 * n))
+    K.has_sorted_indices = True
     return K, f, axes
 
 
