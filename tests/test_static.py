@@ -1,0 +1,92 @@
+"""Static analyses and linear buckling through case files (analysis = "static" | "buckle")."""
+
+import json
+from pathlib import Path
+
+import meshio
+import numpy as np
+import pytest
+
+from sphshell.build import build_case
+from sphshell.case import load_case, validate_case
+from sphshell.runner import run_analysis
+from sphshell.verification import clamped_elastica_load_ratio
+
+ROOT = Path(__file__).resolve().parents[1]
+COLUMN = ROOT / "examples" / "euler_column.toml"
+
+
+def _variant(tmp_path, src, name, header, tail=""):
+    """The example with extra top-level keys (and tables at the end), beside the original."""
+    text = src.read_text()
+    path = src.parent / f".test_{name}.toml"
+    path.write_text(header + "\n" + text.replace(f'name = "{load_case(src).name}"',
+                                                 f'name = "{name}"') + "\n" + tail + "\n")
+    return path
+
+
+@pytest.fixture(scope="module")
+def buckle_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("buckle")
+    path = _variant(out, COLUMN, "column_buckle", 'analysis = "buckle"')
+    try:
+        summary = run_analysis(build_case(load_case(path), path), out, progress=False)
+    finally:
+        path.unlink()
+    return out, summary
+
+
+def test_analysis_buckle_turns_the_column_into_a_linear_buckling_analysis(buckle_dir):
+    out, s = buckle_dir
+    f = s["buckling_factors"]
+    assert f == sorted(f) and f[0] > 0
+    # 50 x 5 particles (with the case's L/1000 imperfection): -1.1 % against 4 pi^2 EI/L^2
+    assert s["buckling_loads"][0] == pytest.approx(21589.8, rel=0.02)
+    assert s["buckling_load_reference"] == "axial_force"
+    mesh = meshio.read(out / "fields" / "mode_01.vtu")
+    w = mesh.point_data["displacement"][:, 2]
+    assert np.max(np.abs(w)) == pytest.approx(1.0)
+    # first mode of the clamped column: one full wave, largest at mid-span
+    x = mesh.points[:, 0]
+    assert abs(x[np.argmax(np.abs(w))] - 100.0) < 10.0
+    assert json.loads((out / "summary.json").read_text())["analysis"] == "buckle"
+
+
+def test_imperfection_from_a_buckling_mode(buckle_dir, tmp_path):
+    out, _ = buckle_dir
+    data = {k: v for k, v in __import__("tomllib").loads(COLUMN.read_text()).items()}
+    data["imperfections"] = [{"type": "mode", "file": str(out), "mode": 1, "amplitude": 0.3}]
+    built = build_case(validate_case(data, tmp_path / "c.toml"), tmp_path / "c.toml")
+    assert np.max(np.abs(built.model.positions[:, 2])) == pytest.approx(0.3, rel=1e-6)
+
+
+def test_static_column_path_against_the_elastica(tmp_path):
+    path = _variant(tmp_path, COLUMN, "column_static", 'analysis = "static"',
+                    "[static]\nlpf_max = 0.25\ninitial_increment = 0.002")
+    try:
+        s = run_analysis(build_case(load_case(path), path), tmp_path / "out", progress=False)
+    finally:
+        path.unlink()
+    assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(0.25)
+    d = np.loadtxt(tmp_path / "out" / "history.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "out" / "history.csv").read_text().splitlines()[0].split(",")
+    D, P = d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
+    sel = D > 2.0
+    ref = 21589.8 * clamped_elastica_load_ratio(D[sel] / 200.0)
+    # 50 x 5 with the case's L/1000 imperfection: -3.6 % at 2 mm (about 1.6 % of it is the
+    # imperfection, w0/w), -2.9 % at 15 mm: the discrete model is softer (see the README)
+    assert np.max(np.abs(P[sel] / ref - 1)) < 0.04
+
+
+def test_static_arch_passes_its_limit_point():
+    path = ROOT / "examples" / "semicircular_arch_static.toml"
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        s = run_analysis(build_case(load_case(path), path), Path(tmp), progress=False)
+        d = np.loadtxt(Path(tmp) / "history.csv", delimiter=",", skiprows=1)
+    assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(1.0)
+    lim = s["limit_load"]
+    # 5 x 47 particles: -4.9 % against the elastica with extension and shear (45.3 kN)
+    assert lim["value"] == pytest.approx(45298.5, rel=0.06)
+    assert 40.0 < lim["displacement"] < 55.0
+    assert d[-1, 1] == pytest.approx(110.0, rel=1e-3)  # continued to 110 mm
