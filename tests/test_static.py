@@ -28,8 +28,8 @@ def _variant(tmp_path, src, name, header, tail=""):
 @pytest.fixture(scope="module")
 def buckle_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("buckle")
-    path = _variant(out, COLUMN, "column_buckle", 'analysis = "buckle"')
     try:
+        path = _variant(out, COLUMN, "column_buckle", 'analysis = "buckle"')
         summary = run_analysis(build_case(load_case(path), path), out, progress=False)
     finally:
         path.unlink()
@@ -61,9 +61,9 @@ def test_imperfection_from_a_buckling_mode(buckle_dir, tmp_path):
 
 
 def test_static_column_path_against_the_elastica(tmp_path):
-    path = _variant(tmp_path, COLUMN, "column_static", 'analysis = "static"',
-                    "[static]\nlpf_max = 0.25\ninitial_increment = 0.002")
     try:
+        path = _variant(tmp_path, COLUMN, "column_static", 'analysis = "static"',
+                        "[static]\nlpf_max = 0.25\ninitial_increment = 0.002")
         s = run_analysis(build_case(load_case(path), path), tmp_path / "out", progress=False)
     finally:
         path.unlink()

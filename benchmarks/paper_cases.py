@@ -1,0 +1,77 @@
+"""End-to-end cost of the paper's two cases, and static versus explicit (issue 4/5 b, d).
+
+Each measurement runs in a fresh Python process so that JIT compilation is counted: once with
+the Numba cache emptied (cold) and once with it warm. Prints a table; --json writes one object.
+
+    python benchmarks/paper_cases.py [--json] [--skip-cold]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES = {
+    "euler_column (explicit, 50x5, 30 ms)": ROOT / "examples" / "euler_column.toml",
+    "semicircular_arch (explicit, 5x47, 3 ms)": ROOT / "examples" / "semicircular_arch.toml",
+    "semicircular_arch (static arc length, 5x47)":
+        ROOT / "examples" / "semicircular_arch_static.toml",
+}
+
+
+def clear_numba_cache():
+    for p in (ROOT / "src" / "sphshell").rglob("__pycache__"):
+        for f in list(p.glob("*.nbi")) + list(p.glob("*.nbc")):
+            f.unlink()
+
+
+def run(case: Path) -> float:
+    with tempfile.TemporaryDirectory() as out:
+        t0 = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "sphshell.cli", "run", str(case), "--out", out,
+                            "--quiet"], capture_output=True, text=True, env=dict(os.environ))
+        wall = time.perf_counter() - t0
+        if r.returncode != 0:
+            raise SystemExit(f"{case} failed:\n{r.stderr}")
+        summary = json.loads((Path(out) / "summary.json").read_text())
+    return wall, summary.get("wall_time_s")
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--skip-cold", action="store_true")
+    a = ap.parse_args()
+    rows = {}
+    for name, case in CASES.items():
+        cold = None
+        if not a.skip_cold:
+            clear_numba_cache()
+            cold = run(case)
+        warm = run(case)
+        rows[name] = {"cold_total_s": cold[0] if cold else None, "warm_total_s": warm[0],
+                      "solver_s": warm[1], "compile_and_setup_s": (cold[0] - warm[0]) if cold
+                      else None}
+    ex = rows["semicircular_arch (explicit, 5x47, 3 ms)"]["warm_total_s"]
+    st = rows["semicircular_arch (static arc length, 5x47)"]["warm_total_s"]
+    result = {"cases": rows, "arch_static_over_explicit": st / ex}
+    if a.json:
+        print(json.dumps(result, indent=2))
+        return
+    print(f"{'case':48s} {'cold (s)':>9s} {'warm (s)':>9s} {'solver (s)':>10s}")
+    for name, r in rows.items():
+        cold = f"{r['cold_total_s']:9.1f}" if r["cold_total_s"] else f"{'-':>9s}"
+        print(f"{name:48s} {cold} {r['warm_total_s']:9.1f} {r['solver_s']:10.1f}")
+    print(f"static / explicit wall time, arch 5x47: {st / ex:.2f} (target <= 0.1)")
+
+
+if __name__ == "__main__":
+    main()
