@@ -90,3 +90,18 @@ def test_static_arch_passes_its_limit_point():
     assert lim["value"] == pytest.approx(45298.5, rel=0.06)
     assert 40.0 < lim["displacement"] < 55.0
     assert d[-1, 1] == pytest.approx(110.0, rel=1e-3)  # continued to 110 mm
+
+
+def test_under_supported_static_model_names_the_free_dofs(tmp_path, capsys):
+    from sphshell.cli import main
+    from test_case_files import small_case
+    from test_cli import _write_toml
+    data = small_case()
+    data["analysis"] = "static"
+    data["supports"] = [{"set": "root", "dofs": ["uz", "r1", "r2"]}]  # in-plane motion free
+    _write_toml(tmp_path / "free.toml", data)
+    code = main(["run", str(tmp_path / "free.toml"), "--out", str(tmp_path / "out"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "supports: under-supported" in err
+    assert "ux" in err or "uy" in err
+    assert not (tmp_path / "out").exists()

@@ -266,7 +266,12 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
                               force_tolerance=sp.force_tolerance,
                               detect_bifurcation=sp.detect_bifurcation,
                               branch_switch=sp.branch_switch, hourglass=_hourglass(case))
-    solver = StaticSolver(built.model, built.conditions, settings)
+    from .case import CaseError
+    from .static import UnderSupportedError
+    try:
+        solver = StaticSolver(built.model, built.conditions, settings)
+    except UnderSupportedError as exc:
+        raise CaseError(built.file, "supports", str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)
     (out / "case.toml").write_text(built.file.read_text(encoding="utf-8"), encoding="utf-8")
     requests = history_requests(case)
@@ -357,6 +362,12 @@ def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     case = built.case
     m = built.model
     mech = Mechanics(m, m.mass, m.rotary_inertia, _hourglass(case), 0.0)
+    from .case import CaseError
+    from .static import StaticSettings, StaticSolver, UnderSupportedError
+    try:
+        StaticSolver(m, built.conditions, StaticSettings(hourglass=_hourglass(case)))
+    except UnderSupportedError as exc:
+        raise CaseError(built.file, "supports", str(exc)) from None
     t0 = time.perf_counter()
     res = linear_buckling(mech, built.conditions, k=case.buckle.modes)
     wall = time.perf_counter() - t0

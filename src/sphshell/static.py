@@ -76,6 +76,33 @@ class StaticResult:
     message: str = ""
 
 
+class UnderSupportedError(ValueError):
+    """The supports leave a rigid-body (zero-stiffness) mode: a static solution is not unique."""
+
+
+DOF_NAMES = ("ux", "uy", "uz", "r1", "r2")
+
+
+def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int):
+    """Raise UnderSupportedError naming the DOFs of a zero-stiffness mode of K_FF, if any."""
+    diag = float(np.max(np.abs(K_ff.diagonal()))) or 1.0
+    try:
+        vals, vecs = spla.eigsh(K_ff.tocsc(), k=1, sigma=-1e-6 * diag, which="LM")
+    except (RuntimeError, spla.ArpackNoConvergence):
+        return
+    if vals[0] > 1e-9 * diag:
+        return
+    full = np.zeros(5 * n)
+    full[free] = vecs[:, 0]
+    share = (full.reshape(n, 5) ** 2).sum(axis=0)
+    names = [DOF_NAMES[i] for i in np.argsort(share)[::-1] if share[i] > 0.05 * share.sum()]
+    parts = np.flatnonzero(np.abs(full.reshape(n, 5)).max(axis=1) > 0.1 * np.abs(full).max())
+    raise UnderSupportedError(
+        f"under-supported for a static analysis: a rigid-body (zero-stiffness) mode moves "
+        f"{', '.join(names)} of {len(parts)} particle(s) (e.g. particle {int(parts[0])}); "
+        f"support those degrees of freedom")
+
+
 class StaticSolver:
     """Equilibrium path of a model under the (scaled) loads and prescribed motions of a case.
 
@@ -105,6 +132,7 @@ class StaticSolver:
         self.weight = np.tile([1.0, 1.0, 1.0, Lc * Lc, Lc * Lc], n)
         self.u_total = np.zeros(5 * n)  # accumulated generalised displacement (for the norm)
         self._refresh()
+        check_supported(self._Kff(), self.free, n)
 
     # ------------------------------------------------------------------ state
     def _fixed_rotations(self) -> np.ndarray:
