@@ -32,11 +32,14 @@ velocity dependent and not part of Pi.
 
 Sparsity. The material part of particle a couples the particles of {a} u N(a), so it fills the
 blocks of neighbours of neighbours (the 2-ring); the hourglass term of a pair (a, b) couples
-N(a) u N(b), so its translation-translation part fills the 3-ring. The assembly is a row-wise
-gather (Gustavson-like, compiled, parallel over row chunks) into precomputed block patterns:
-5 x 5 blocks on the 2-ring and a scalar (x I_3) matrix on the 3-ring for the hourglass
-translations, summed as CSR. This avoids the |N(a)|^2 COO triples per particle (about 5e8
-entries for 25 000 particles) a naive COO assembly would create.
+N(a) u N(b), so its translation-translation part fills the 3-ring (x I_3). The assembly is a
+compiled row-wise gather, parallel over chunks of rows (no race, deterministic): for each row
+particle b the 5 x 5 blocks on its 2-ring and the scalar hourglass coupling on its 3-ring are
+accumulated in a local buffer and written straight into the CSR arrays (sorted columns). The
+|N(a)|^2 COO triples per particle of a naive COO assembly (about 5e8 entries for 25 000
+particles) are never formed. The pattern depends on the model only (not on the state), so
+tangents of two states of a model share indptr/indices; entries that vanish in a particular
+state (e.g. the membrane-bending coupling of a flat plate) are stored as zeros.
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit, prange
 
-from .explicit import Mechanics, Workspace, internal_forces
+from .explicit import Mechanics, Workspace, default_threads, internal_forces
 
 __all__ = ["rotation_axes", "rodrigues_array", "apply_increment", "generalized_forces",
            "tangent_stiffness", "tangent_and_forces", "director_gradient"]
@@ -130,7 +133,7 @@ def rotation_vectors(dq, axes) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # forces
 # --------------------------------------------------------------------------------------------
-def director_gradient(mech: Mechanics, ws: Workspace, d=None) -> np.ndarray:
+def director_gradient(mech: Mechanics, ws: Workspace) -> np.ndarray:
     """dPi/dd_b (n, 3) of the state in ws, hourglass included (the h of gather_forces)."""
     m = mech.model
     nb = m.neighbours
@@ -195,7 +198,8 @@ def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, 
         for o in (0, 3):  # membrane and bending: l = K^T e K (to_local_tensor)
             T[o, o], T[o, o + 1], T[o, o + 2] = K00 * K00, K10 * K10, 2.0 * K00 * K10
             T[o + 1, o], T[o + 1, o + 1], T[o + 1, o + 2] = K01 * K01, K11 * K11, 2.0 * K01 * K11
-            T[o + 2, o], T[o + 2, o + 1], T[o + 2, o + 2] = K00 * K01, K10 * K11, K00 * K11 + K10 * K01
+            T[o + 2, o], T[o + 2, o + 1] = K00 * K01, K10 * K11
+            T[o + 2, o + 2] = K00 * K11 + K10 * K01
         T[6, 6], T[6, 7], T[7, 6], T[7, 7] = K00, K10, K01, K11
         t = thick[a]
         C = np.zeros((8, 8))
@@ -527,8 +531,21 @@ def _nchunk(n):
 # --------------------------------------------------------------------------------------------
 # public
 # --------------------------------------------------------------------------------------------
-def tangent_and_forces(mech: Mechanics, x, d, frames_now=None):
-    """(K, f, axes): the tangent (csr, 5n x 5n), -dPi/dq (5n,) and the rotation axes used."""
+def tangent_and_forces(mech: Mechanics, x, d, frames_now=None, threads: int | None = None):
+    """(K, f, axes): the tangent (csr, 5n x 5n), -dPi/dq (5n,) and the rotation axes used.
+
+    threads: numba threads for the compiled passes (default: explicit.default_threads(n), one
+    thread for small models); the previous setting is restored on return.
+    """
+    saved = numba.get_num_threads()
+    numba.set_num_threads(int(threads or default_threads(mech.model.n)))
+    try:
+        return _tangent_and_forces(mech, x, d, frames_now)
+    finally:
+        numba.set_num_threads(saved)
+
+
+def _tangent_and_forces(mech: Mechanics, x, d, frames_now):
     m = mech.model
     nb = m.neighbours
     n = m.n
@@ -547,8 +564,8 @@ def tangent_and_forces(mech: Mechanics, x, d, frames_now=None):
     he = np.einsum("nk,nik->ni", h, axes)
     ed = np.einsum("nik,nk->ni", axes, d)
     ee = np.einsum("nik,njk->nij", axes, axes)
-    Gd = np.ascontiguousarray(0.5 * (ed[:, :, None] * he[:, None, :] + he[:, :, None] * ed[:, None, :])
-                              - np.sum(h * d, axis=1)[:, None, None] * ee)
+    Gd = 0.5 * (ed[:, :, None] * he[:, None, :] + he[:, :, None] * ed[:, None, :])
+    Gd = np.ascontiguousarray(Gd - np.sum(h * d, axis=1)[:, None, None] * ee)
     hg = mech.hourglass > 0.0
     rptr2, rcol2, rptr3, rcol3 = _patterns(m)
     nch = _nchunk(n)
@@ -577,12 +594,13 @@ def tangent_and_forces(mech: Mechanics, x, d, frames_now=None):
     return K, f, axes
 
 
-def tangent_stiffness(mech: Mechanics, x, d, frames_now=None, return_axes: bool = False):
+def tangent_stiffness(mech: Mechanics, x, d, frames_now=None, return_axes: bool = False,
+                      threads: int | None = None):
     """Exact Hessian of Pi in the generalised coordinates (csr_matrix, 5n x 5n).
 
     x (n, 3), d (n, 3) the current state; frames_now the rotation axes (n, 2, 3) (or frames
     (n, 3, 3) whose first two rows are the axes), default :func:`rotation_axes` (model, d).
     With return_axes, returns (K, axes).
     """
-    K, _, axes = tangent_and_forces(mech, x, d, frames_now)
+    K, _, axes = tangent_and_forces(mech, x, d, frames_now, threads)
     return (K, axes) if return_axes else K
