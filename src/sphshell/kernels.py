@@ -32,12 +32,16 @@ parallel (prange) with results independent of the number of threads.
 Performance notes. Each per-particle loop is compiled twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range). The entry points pick
 the twin when numba runs on one thread, which saves the start-up of a parallel region (a few
-microseconds, seven per step; it dominates small models); the arithmetic of each particle is
+microseconds each, seven per step, noticeable in small models); the arithmetic of a particle is
 identical in both, so results do not depend on the thread count. Pair and neighbour indices are
 converted to unsigned integers before they index an array, so that numba emits no
-negative-index wraparound code in the inner loops. Rotations are composed with scalar 3x3
+negative-index wraparound code in the inner loops. In the hourglass pass the factors 2 and 1/2
+of the force and the energy are applied once per particle instead of once per pair (scaling by
+a power of two is exact, so the sums are unchanged), and the viscosity tests the sign of the
+approach velocity before it takes a square root. Rotations are composed with scalar 3x3
 products (no temporary arrays, no BLAS call per particle) and the constraint step uses scratch
-arrays allocated once per ``advance`` call.
+arrays allocated once per ``advance`` call. The inner reductions are not vectorised: that would
+reorder the sums (fastmath), which is not used.
 """
 
 import math
@@ -527,7 +531,7 @@ def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
         _update_parallel(dt, N0, x, v_new, omega_new, R, d)
 
 
-def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work):
+def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work):
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
@@ -535,12 +539,15 @@ def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work):
         s0 = ws * d[a, 0]
         s1 = ws * d[a, 1]
         s2 = ws * d[a, 2]
+        N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
         for p in range(_U(ptr[a]), _U(ptr[a + 1])):
             b = _U(idx[p])
             w = wk[p] * area[b]
-            s0 += w * d[b, 0]
-            s1 += w * d[b, 1]
-            s2 += w * d[b, 2]
+            # neighbour b's rotation applied to a's own reference normal: R_b N_a (= n_b on a
+            # flat reference; on a curved one the raw n_b would pull n_a off N_a at rest)
+            s0 += w * (R[b, 0, 0] * N0a0 + R[b, 0, 1] * N0a1 + R[b, 0, 2] * N0a2)
+            s1 += w * (R[b, 1, 0] * N0a0 + R[b, 1, 1] * N0a1 + R[b, 1, 2] * N0a2)
+            s2 += w * (R[b, 2, 0] * N0a0 + R[b, 2, 1] * N0a1 + R[b, 2, 2] * N0a2)
             ws += w
         m0 = s0 / ws
         m1 = s1 / ws
@@ -593,16 +600,21 @@ _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 @njit(cache=True)
 def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
-    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised.
+    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
+    in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
+    particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
+    exactly; on a curved one it leaves the reference state and rigid rotations untouched,
+    which the raw average of normals does not (it would turn the directors of a curved shell
+    at rest towards their neighbours', feeding energy into it).
 
     The filter is a rotation of the director; the work it does against the internal moments
     (energy it removes) is returned per particle in ``work``.
     """
     if _serial(d.shape[0]):
-        _filter_average_serial(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work)
+        _filter_average_serial(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
         _filter_rotate_serial(rot_free, N0, R, d, d_tmp, tau, work)
     else:
-        _filter_average_parallel(alpha, ptr, idx, wk, area, w_self, d, d_tmp, work)
+        _filter_average_parallel(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
         _filter_rotate_parallel(rot_free, N0, R, d, d_tmp, tau, work)
 
 

@@ -152,12 +152,17 @@ def read_history(path: Path):
     return header, data.reshape(-1, len(header))
 
 
-def limit_load(displacement, load, drop: float = 0.02):
-    """Maximum load before the load first falls ``drop`` (relative) below its running max."""
+def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5):
+    """Maximum load before the load first falls ``drop`` (relative) below its running max.
+
+    Dips are only considered once the running maximum exceeds ``significant`` times the
+    largest load of the whole history, so early dynamic wiggles are not taken for a limit.
+    """
     P = np.asarray(load, float)
+    if P.size == 0 or np.max(P) <= 0:
+        return None
     run = np.maximum.accumulate(P)
-    after = np.flatnonzero(P < (1.0 - drop) * run)
-    after = after[run[after] > 0]
+    after = np.flatnonzero((P < (1.0 - drop) * run) & (run >= significant * np.max(P)))
     if after.size == 0:
         return None
     i = int(np.argmax(P[: after[0] + 1]))
