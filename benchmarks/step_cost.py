@@ -13,9 +13,11 @@ steps see a developed state.
     python benchmarks/step_cost.py --tiny     # one tiny plate, a few steps (smoke test)
     python benchmarks/step_cost.py --large    # adds N = 250 000
 
-Reported per size: pairs (directed neighbour pairs, sum of the list lengths), ns per pair per
-step, particle-steps per second, microseconds per particle-step, and the speedup
-(1-thread time / all-threads time). The JSON keys ``ns_per_pair_1thread``,
+Each time is the best of --repeats batches of ``steps`` steps (about --target seconds each), the
+batches of the thread counts alternating so that a busy phase of a shared machine hits them
+alike. Reported per size: pairs (directed neighbour pairs, sum of the list lengths), steps per
+batch, ns per pair per step, particle-steps per second, microseconds per particle-step, and
+the speedup (1-thread time / all-threads time). The JSON keys ``ns_per_pair_1thread``,
 ``ns_per_pair_all_threads``, ``speedup_2threads`` and ``speedup_all_threads`` refer to the
 largest size run (N = 25 000 by default; ``reference_n`` says which); ``speedup_2threads`` is
 null where numba has fewer than 2 threads.
@@ -69,26 +71,34 @@ def build(n: int, threads: int) -> ExplicitSolver:
     return solver
 
 
-def time_steps(solver: ExplicitSolver, threads: int, steps: int, repeats: int) -> float:
-    """Best wall time of ``steps`` steps over ``repeats`` tries, seconds per step."""
-    solver.threads = threads
-    solver.step(max(2, steps // 10))  # warm-up (compilation is cached; pages, caches, threads)
-    best = math.inf
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        solver.step(steps)
-        best = min(best, time.perf_counter() - t0)
-    return best / steps
+def timed_batch(solver: ExplicitSolver, threads: int, steps: int) -> float:
+    """Wall time of ``steps`` steps on ``threads`` threads, seconds per step."""
+    solver.threads = threads  # ExplicitSolver.step calls numba.set_num_threads(threads)
+    t0 = time.perf_counter()
+    solver.step(steps)
+    return (time.perf_counter() - t0) / steps
 
 
 def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int) -> dict:
+    """Best time per step over ``repeats`` batches for each thread count.
+
+    The batches of the thread counts alternate, so that a slow phase of a shared machine
+    affects them alike; the minimum is the least disturbed estimate.
+    """
     solver = build(n, thread_counts[0])
     pairs = int(solver.model.neighbours.ptr[-1])
-    # aim at target_s per timed run with ~60 ns per pair on one thread
-    steps = max(min_steps, int(target_s / (60e-9 * max(pairs, 1))))
-    row = {"n": n, "pairs": pairs, "pairs_per_particle": pairs / n, "steps": steps}
+    # aim at target_s per timed batch with ~45 ns per pair per step on one thread
+    steps = max(min_steps, int(target_s / (45e-9 * max(pairs, 1))))
+    row = {"n": n, "pairs": pairs, "pairs_per_particle": pairs / n, "steps": steps,
+           "repeats": repeats}
+    for k in thread_counts:  # warm-up (compilation is cached; pages, caches, thread pool)
+        timed_batch(solver, k, max(2, steps // 5))
+    best = {k: math.inf for k in thread_counts}
+    for _ in range(repeats):
+        for k in thread_counts:
+            best[k] = min(best[k], timed_batch(solver, k, steps))
     for k in thread_counts:
-        dt = time_steps(solver, k, steps, repeats)
+        dt = best[k]
         row[f"s_per_step_{k}"] = dt
         row[f"ns_per_pair_{k}"] = 1e9 * dt / pairs
         row[f"particle_steps_per_s_{k}"] = n / dt
@@ -103,17 +113,17 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--tiny", action="store_true", help="only a tiny plate, a few steps")
     ap.add_argument("--large", action="store_true", help="add N = 250 000")
-    ap.add_argument("--target", type=float, default=1.0, help="seconds per timed run")
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--target", type=float, default=0.25, help="seconds per timed batch")
+    ap.add_argument("--repeats", type=int, default=8, help="timed batches per thread count")
     a = ap.parse_args(argv)
 
     nmax = numba.config.NUMBA_NUM_THREADS
     thread_counts = [1] + ([2] if nmax >= 2 else []) + ([nmax] if nmax > 2 else [])
     if a.tiny:
-        sizes, target, repeats, min_steps = [50], 0.02, 1, 5
+        sizes, target, repeats, min_steps = [50], 0.02, 2, 5
     else:
         sizes = [250, 2500, 25000] + ([250000] if a.large else [])
-        target, repeats, min_steps = a.target, a.repeats, 20
+        target, repeats, min_steps = a.target, a.repeats, 5
     rows = [measure(n, thread_counts, target, repeats, min_steps) for n in sizes]
     numba.set_num_threads(nmax)
 
