@@ -117,7 +117,7 @@ class Workspace:
                 self.reaction_force, self.reaction_moment, self.acc)
 
 
-SERIAL_BELOW = 4000  # particles: below this a step is too short to amortise thread start-up
+SERIAL_BELOW = 200  # particles; 2 threads measured 1.65x faster than 1 already at N = 250
 
 
 def default_threads(n: int) -> int:
