@@ -117,7 +117,8 @@ class Workspace:
                 self.reaction_force, self.reaction_moment, self.acc)
 
 
-SERIAL_BELOW = 200  # particles; 2 threads measured 1.65x faster than 1 already at N = 250
+SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
+# machine, but up to 10x slower when another process holds the second core)
 
 
 def default_threads(n: int) -> int:

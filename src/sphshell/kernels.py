@@ -491,6 +491,24 @@ def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau
                             v_new, omega_new)
 
 
+@njit(cache=True)
+def _store_rotation(a, n00, n01, n02, n10, n11, n12, n20, n21, n22, N0, R, d):
+    """R_a = the given matrix, and the director d_a = R_a N0_a (Eq. 25)."""
+    R[a, 0, 0] = n00
+    R[a, 0, 1] = n01
+    R[a, 0, 2] = n02
+    R[a, 1, 0] = n10
+    R[a, 1, 1] = n11
+    R[a, 1, 2] = n12
+    R[a, 2, 0] = n20
+    R[a, 2, 1] = n21
+    R[a, 2, 2] = n22
+    N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
+    d[a, 0] = n00 * N0a0 + n01 * N0a1 + n02 * N0a2
+    d[a, 1] = n10 * N0a0 + n11 * N0a1 + n12 * N0a2
+    d[a, 2] = n20 * N0a0 + n21 * N0a1 + n22 * N0a2
+
+
 def _update_loop(dt, N0, x, v_new, omega_new, R, d):
     n = x.shape[0]
     for a in prange(n):
@@ -500,19 +518,7 @@ def _update_loop(dt, N0, x, v_new, omega_new, R, d):
             dt * omega_new[a, 0], dt * omega_new[a, 1], dt * omega_new[a, 2],
             R[a, 0, 0], R[a, 0, 1], R[a, 0, 2], R[a, 1, 0], R[a, 1, 1], R[a, 1, 2],
             R[a, 2, 0], R[a, 2, 1], R[a, 2, 2])
-        R[a, 0, 0] = n00
-        R[a, 0, 1] = n01
-        R[a, 0, 2] = n02
-        R[a, 1, 0] = n10
-        R[a, 1, 1] = n11
-        R[a, 1, 2] = n12
-        R[a, 2, 0] = n20
-        R[a, 2, 1] = n21
-        R[a, 2, 2] = n22
-        N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
-        d[a, 0] = n00 * N0a0 + n01 * N0a1 + n02 * N0a2
-        d[a, 1] = n10 * N0a0 + n11 * N0a1 + n12 * N0a2
-        d[a, 2] = n20 * N0a0 + n21 * N0a1 + n22 * N0a2
+        _store_rotation(a, n00, n01, n02, n10, n11, n12, n20, n21, n22, N0, R, d)
 
 
 _update_parallel, _update_serial = _twins(_update_loop)
@@ -579,19 +585,7 @@ def _filter_rotate_loop(rot_free, N0, R, d, d_tmp, tau, work):
         n00, n01, n02, n10, n11, n12, n20, n21, n22 = _rotated(
             t0, t1, t2, R[a, 0, 0], R[a, 0, 1], R[a, 0, 2], R[a, 1, 0], R[a, 1, 1], R[a, 1, 2],
             R[a, 2, 0], R[a, 2, 1], R[a, 2, 2])
-        R[a, 0, 0] = n00
-        R[a, 0, 1] = n01
-        R[a, 0, 2] = n02
-        R[a, 1, 0] = n10
-        R[a, 1, 1] = n11
-        R[a, 1, 2] = n12
-        R[a, 2, 0] = n20
-        R[a, 2, 1] = n21
-        R[a, 2, 2] = n22
-        N0a0, N0a1, N0a2 = N0[a, 0], N0[a, 1], N0[a, 2]
-        d[a, 0] = n00 * N0a0 + n01 * N0a1 + n02 * N0a2
-        d[a, 1] = n10 * N0a0 + n11 * N0a1 + n12 * N0a2
-        d[a, 2] = n20 * N0a0 + n21 * N0a1 + n22 * N0a2
+        _store_rotation(a, n00, n01, n02, n10, n11, n12, n20, n21, n22, N0, R, d)
 
 
 _filter_average_parallel, _filter_average_serial = _twins(_filter_average_loop)
