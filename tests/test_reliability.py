@@ -123,3 +123,29 @@ def test_fuzzed_cases_give_case_errors_never_tracebacks(junk, key):
         validate_case(data, "fuzz.toml")
     except CaseError as exc:
         assert str(exc).startswith("fuzz.toml")
+
+
+def test_ctrl_c_stops_cleanly_and_writes_what_was_computed(tmp_path):
+    import json
+    d = long_case(3e-3)
+    _write_toml(tmp_path / "c.toml", d)
+    out = tmp_path / "out"
+    p = subprocess.Popen([sys.executable, "-m", "sphshell.cli", "run", str(tmp_path / "c.toml"),
+                          "--out", str(out), "--quiet"], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    t0 = time.time()
+    while time.time() - t0 < 120:
+        if (out / "history.csv").exists() and \
+                len((out / "history.csv").read_text().splitlines()) > 50:
+            break
+        time.sleep(0.05)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 130, stderr
+    assert "Traceback" not in stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "interrupted" and 0 < s["steps_done"]
+    assert (out / "checkpoint.npz").exists() and (out / "fields.pvd").exists()
+    r = sphshell("run", str(tmp_path / "c.toml"), "--resume", str(out), "--quiet")
+    assert r.returncode == 0, r.stderr
+    assert json.loads((out / "summary.json").read_text())["status"] == "completed"

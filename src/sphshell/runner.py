@@ -188,6 +188,8 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     if not fields.entries or fields.entries[-1][0] < solver.state.t:
         fields.write(solver)
     hist.close()
+    if status != "completed":  # an interrupt may have cut a row short: keep the good rows
+        _truncate_history(out / "history.csv", book["history_rows"])
     header, data = read_history(out / "history.csv")
     e = solver.energies
     summary.update({
