@@ -339,19 +339,15 @@ class _ReferenceState:
 
     def __init__(self, model, result):
         from .explicit import Energies, State, Workspace
+        from .tangent import rodrigues_array
         self.model = model
         self.state = State.reference(model)
         self.state.x = model.positions + result.reference_displacement
-        self.state.R = np.array([kernels_rodrigues(w) for w in result.reference_rotation])
+        self.state.R = rodrigues_array(result.reference_rotation)
         self.ws = Workspace.allocate(model.n)
         self.ws.reaction_force[:] = result.reaction_force
         self.ws.reaction_moment[:] = result.reaction_moment
         self.energies = Energies(0, 0, 0, 0, 0, 0, 0, 0)
-
-
-def kernels_rodrigues(w):
-    from .kernels import rodrigues
-    return rodrigues(float(w[0]), float(w[1]), float(w[2]))
 
 
 def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
@@ -360,7 +356,6 @@ def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     import meshio
     from .buckling import linear_buckling
     from .explicit import Mechanics
-    from .results import rotation_vectors  # noqa: F401
     case = built.case
     m = built.model
     mech = Mechanics(m, m.mass, m.rotary_inertia, _hourglass(case), 0.0)
