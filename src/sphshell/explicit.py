@@ -146,17 +146,16 @@ class Mechanics:
     viscosity: float
     khg: np.ndarray = field(init=False)
     w_self: np.ndarray = field(init=False)
+    density: float = field(init=False)  # mass density including mass scaling
+    sound_speed: float = field(init=False)  # membrane wave speed c of Eq. (8)
 
     def __post_init__(self):
         m = self.model
+        mat = m.material
         self.khg = hourglass_pair_stiffness(m)
         self.w_self = cubic_spline_array(np.zeros(m.n), m.h) * m.areas
-
-    @property
-    def sound_speed(self) -> float:
-        mat = self.model.material
-        rho = float(np.mean(self.mass / (self.model.thickness * self.model.areas)))
-        return math.sqrt(mat.E / (rho * (1.0 - mat.nu ** 2)))
+        self.density = float(np.mean(self.mass / (m.thickness * m.areas)))
+        self.sound_speed = math.sqrt(mat.E / (self.density * (1.0 - mat.nu ** 2)))
 
     def force_args(self):
         m = self.model
@@ -165,7 +164,7 @@ class Mechanics:
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
                 m.metric_ref, m.curvature_ref, m.shear_ref, m.pair_coords, self.khg,
                 m.pair_kernel_slope, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
-                float(np.mean(self.mass / (m.thickness * m.areas))), self.hourglass,
+                self.density, self.hourglass,
                 self.viscosity, self.sound_speed)
 
 

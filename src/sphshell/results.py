@@ -133,15 +133,28 @@ class FieldWriter:
         self._write_pvd()
 
     def _write_pvd(self):
-        lines = ['<?xml version="1.0"?>',
-                 '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
-                 "  <Collection>"]
-        lines += [f'    <DataSet timestep="{t:.9g}" group="" part="0" file="{f}"/>'
-                  for t, f in self.entries]
-        lines += ["  </Collection>", "</VTKFile>", ""]
-        tmp = self.dir / "fields.pvd.tmp"
-        tmp.write_text("\n".join(lines), encoding="utf-8")
-        os.replace(tmp, self.dir / "fields.pvd")
+        write_pvd(self.dir, self.entries)
+
+
+def write_pvd(directory: Path, entries):
+    """DIR/fields.pvd listing (time or mode number, file) entries, written atomically."""
+    lines = ['<?xml version="1.0"?>',
+             '<VTKFile type="Collection" version="0.1" byte_order="LittleEndian">',
+             "  <Collection>"]
+    lines += [f'    <DataSet timestep="{t:.9g}" group="" part="0" file="{f}"/>'
+              for t, f in entries]
+    lines += ["  </Collection>", "</VTKFile>", ""]
+    tmp = directory / "fields.pvd.tmp"
+    tmp.write_text("\n".join(lines), encoding="utf-8")
+    os.replace(tmp, directory / "fields.pvd")
+
+
+def history_extremes(columns, data) -> dict:
+    """Smallest and largest value of each history column (after ``time``)."""
+    if not len(data):
+        return {}
+    return {c: {"min": float(np.min(data[:, i + 1])), "max": float(np.max(data[:, i + 1]))}
+            for i, c in enumerate(columns)}
 
 
 def read_history(path: Path):

@@ -18,8 +18,9 @@ from .build import BuiltCase
 from .case import HistorySpec
 from .checkpoint import case_digest, load_checkpoint, restore, save_checkpoint
 from .explicit import DivergenceError, ExplicitSolver
-from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns, limit_load,
-                      make_plots, read_history, write_json_atomic)
+from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns,
+                      history_extremes, limit_load, make_plots, read_history, write_json_atomic,
+                      write_pvd)
 from .verification import critical_load_bilinear, critical_load_from_postbuckling
 
 
@@ -197,8 +198,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
         "wall_time_s": wall, "energies": e.as_dict(),
         "energy_balance_error": e.relative_balance_error,
         "kinetic_to_internal_max": _ke_ratio(header, data),
-        "history": {c: {"min": float(np.min(data[:, i + 1])), "max": float(np.max(data[:, i + 1]))}
-                    for i, c in enumerate(columns)} if len(data) else {},
+        "history": history_extremes(columns, data),
         "plots": [p.model_dump() for p in case.output.plots],
     })
     if failure is not None:
@@ -319,9 +319,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
                "increments": solver.step_count, "lpf_reached": solver.lpf, "wall_time_s": wall,
                "energies": solver.energies.as_dict(), "plots": [p.model_dump() for p in
                                                                   case.output.plots],
-               "history": {c: {"min": float(np.min(data[:, i + 1])),
-                               "max": float(np.max(data[:, i + 1]))}
-                           for i, c in enumerate(columns)} if len(data) else {}}
+               "history": history_extremes(columns, data)}
     if res is not None:
         summary["message"] = res.message
         summary["critical_points"] = [vars(c) for c in res.critical_points]
@@ -380,10 +378,7 @@ def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
         meshio.write(out / name, meshio.Mesh(m.positions, cells, point_data={
             "displacement": u, "rotation": r, "normal": m.normals}))
         entries.append((i + 1, name))
-    lines = ['<?xml version="1.0"?>', '<VTKFile type="Collection" version="0.1">',
-             "  <Collection>"] + [f'    <DataSet timestep="{t}" file="{f}"/>' for t, f in entries] \
-        + ["  </Collection>", "</VTKFile>", ""]
-    (out / "fields.pvd").write_text("\n".join(lines))
+    write_pvd(out, entries)
     requests = [h for h in case.output.history if h.type != "energy"]
     ref = _ReferenceState(m, res)
     values = evaluate_history(ref, requests, built.sets)
