@@ -80,12 +80,13 @@ def test_mesh_file_is_current(tmp_path):
 
 
 def test_coarse_arch_limit_load(tmp_path):
-    """5 x 25 particles, crown pushed 110 mm over 10 ms (a few seconds on one core).
+    """The paper's 5 x 47 particles, crown pushed 110 mm over 10 ms (a few seconds on one core).
 
-    Measured: 43 816 N at 46.0 mm, -3.3 % against the elastica (KE/IE 0.01 at the limit
-    point, energy-balance error 2e-7 of the external work). The 5 x 47 mesh case at 30 ms
-    gives -4.8 % and 9 x 93 -1.3 % (see the README), so a 5 % band is what this resolution
-    honestly gives.
+    Measured (h = 1.3 spacing): 43 873 N at 47.6 mm, -3.1 % against the elastica (energy-balance
+    error 7e-9 of the external work); the static limit load of the same model is 43 652 N
+    (-3.6 %), so the 10 ms loading adds about +0.5 % of inertia. Coarser arcs are worse with
+    this smoothing length (5 x 37: -4.2 %, 5 x 31: -5.4 %, 5 x 25: -6.5 %; with h = 1.5 spacing
+    5 x 25 gave -3.3 %), because along the arc only one neighbour each side is in the kernel.
 
     The solver is driven directly, not through runner.run_case: in the first few hundred steps
     of a slow arch run the default normal filter feeds a few N mm into the model while the
@@ -98,14 +99,14 @@ def test_coarse_arch_limit_load(tmp_path):
     from sphshell.runner import history_requests
 
     text = (EXAMPLES / "semicircular_arch" / "arch_5x47.toml").read_text()
-    for old, new in (("n_arc = 47", "n_arc = 25"), ("duration = 0.003", "duration = 0.01"),
+    for old, new in (("duration = 0.003", "duration = 0.01"),
                      ("history_interval = 5e-6", "history_interval = 2e-5")):
         assert old in text
         text = text.replace(old, new)
-    case_file = tmp_path / "arch_5x25.toml"
+    case_file = tmp_path / "arch_5x47_10ms.toml"
     case_file.write_text(text)
     built = build_case(load_case(case_file), case_file)
-    assert built.model.n == 125
+    assert built.model.n == 235
     requests = history_requests(built.case)
     col = {n: k for k, n in enumerate(history_columns(requests))}
     rows = []
@@ -118,6 +119,6 @@ def test_coarse_arch_limit_load(tmp_path):
     i = int(np.argmax(P))
     assert np.min(P[i:]) < 0.9 * P[i]  # a limit point: the load drops afterwards
     P_ref, d_ref = elastica()
-    assert P[i] == pytest.approx(P_ref, rel=0.05)
-    assert D[i] == pytest.approx(d_ref, rel=0.1)
+    assert P[i] == pytest.approx(P_ref, rel=0.04)
+    assert D[i] == pytest.approx(d_ref, rel=0.05)
     assert np.max(np.abs(data[:, col["crown_lateral"]])) < 1e-6  # symmetric path

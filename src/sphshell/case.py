@@ -110,7 +110,7 @@ class Material(Strict):
 
 
 class Discretisation(Strict):
-    h_factor: Annotated[float, Field(gt=0.5, le=4.0)] = 1.5
+    h_factor: Annotated[float, Field(gt=0.5, le=4.0)] = 1.3
     gradient_order: Literal[1, 2] = 1
 
 

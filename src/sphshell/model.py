@@ -25,7 +25,7 @@ from .kernel import cubic_spline_array, cubic_spline_derivative_array
 from .material import ElasticMaterial
 from .neighbours import NeighbourList, find_neighbours
 
-DEFAULT_H_FACTOR = 1.5  # smoothing length h = 1.5 x particle spacing (support radius 3 spacings)
+DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
