@@ -1,4 +1,5 @@
-"""End-to-end cost of the paper's two cases, and static versus explicit (issue 4/5 b, d).
+"""End-to-end cost of the paper's two cases, and static versus explicit (issue 4/5 b, d), and
+the Euler column in CalculiX where ccx is installed (item e, benchmarks/calculix_column.py).
 
 Each measurement runs in a fresh Python process so that JIT compilation is counted: once with
 the Numba cache emptied (cold) and once with it warm. Prints a table; --json writes one object.
@@ -17,6 +18,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+from calculix_column import calculix_row, format_row  # benchmarks/ (the script's own folder)
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -62,7 +65,8 @@ def main():
                       else None}
     ex = rows["semicircular_arch (explicit, 5x47, 3 ms)"]["warm_total_s"]
     st = rows["semicircular_arch (static arc length, 5x47)"]["warm_total_s"]
-    result = {"cases": rows, "arch_static_over_explicit": st / ex}
+    ccx = calculix_row({"wall_s": rows[next(iter(CASES))]["warm_total_s"]})  # None: no ccx
+    result = {"cases": rows, "arch_static_over_explicit": st / ex, "calculix_column": ccx}
     if a.json:
         print(json.dumps(result, indent=2))
         return
@@ -71,6 +75,7 @@ def main():
         cold = f"{r['cold_total_s']:9.1f}" if r["cold_total_s"] else f"{'-':>9s}"
         print(f"{name:48s} {cold} {r['warm_total_s']:9.1f} {r['solver_s']:10.1f}")
     print(f"static / explicit wall time, arch 5x47: {st / ex:.2f} (target <= 0.1)")
+    print(format_row(ccx) if ccx else "ccx (CalculiX) not installed: CalculiX row skipped")
 
 
 if __name__ == "__main__":

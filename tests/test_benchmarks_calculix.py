@@ -1,0 +1,116 @@
+"""The CalculiX deck writer of benchmarks/calculix_column.py (no ccx needed), and, where ccx is
+installed, a short real run (slow)."""
+
+import importlib.util
+import math
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("calculix_column",
+                                               ROOT / "benchmarks" / "calculix_column.py")
+cc = importlib.util.module_from_spec(_spec)
+sys.modules.setdefault("calculix_column", cc)
+_spec.loader.exec_module(cc)
+
+
+def _section(deck: str, keyword: str) -> list[str]:
+    """Data lines after the first line starting with ``keyword`` up to the next keyword."""
+    lines = deck.splitlines()
+    i = next(n for n, s in enumerate(lines) if s.upper().startswith(keyword))
+    out = []
+    for s in lines[i + 1:]:
+        if s.startswith("*"):
+            break
+        out.append(s)
+    return out
+
+
+def _ids(lines):
+    return [int(v) for s in lines for v in s.split(",") if v.strip()]
+
+
+@pytest.mark.parametrize("nx, ny", [(12, 2), (5, 3)])
+def test_static_deck_counts_sets_and_steps(nx, ny):
+    deck = cc.static_deck(nx, ny)
+    nodes = _section(deck, "*NODE, NSET=NALL")
+    elems = _section(deck, "*ELEMENT, TYPE=S8R")
+    n_expected = (2 * nx + 1) * (2 * ny + 1) - nx * ny
+    assert len(nodes) == n_expected and len(elems) == nx * ny
+    ids = {int(s.split(",")[0]) for s in nodes}
+    for s in elems:
+        conn = [int(v) for v in s.split(",")[1:]]
+        assert len(conn) == 8 and set(conn) <= ids
+    coords = {int(s.split(",")[0]): [float(v) for v in s.split(",")[1:]] for s in nodes}
+    fixed, loaded = _ids(_section(deck, "*NSET, NSET=FIXED")), _ids(
+        _section(deck, "*NSET, NSET=LOADED"))
+    assert len(fixed) == len(loaded) == 2 * ny + 1
+    assert all(abs(coords[k][0]) < 1e-12 for k in fixed)
+    assert all(abs(coords[k][0] - cc.L) < 1e-9 for k in loaded)
+    # imperfection: 0 at the ends, w0 = L/1000 at mid-span
+    zmax = max(c[2] for c in coords.values())
+    assert math.isclose(zmax, cc.L / 1000.0, rel_tol=1e-9)
+    assert all(abs(coords[k][2]) < 1e-12 for k in fixed + loaded)
+    # one step, NLGEOM static, clamped ends, 60 mm along -x on the loaded edge
+    assert deck.count("*STEP") == 1 and deck.count("*END STEP") == 1
+    assert deck.index("*STEP") < deck.index("*END STEP")
+    assert re.search(r"^\*STEP, NLGEOM", deck, re.M) and "*STATIC" in deck
+    assert "FIXED, 1, 6" in deck and "LOADED, 2, 6" in deck and "LOADED, 1, 1, -60" in deck
+    assert "*SHELL SECTION, ELSET=EALL, MATERIAL=STEEL\n5\n" in deck
+    assert "*ELASTIC\n210000, 0.3\n" in deck
+
+
+def test_buckle_deck_unit_edge_load():
+    nx, ny = 10, 2
+    deck = cc.buckle_deck(nx, ny)
+    assert "*BUCKLE" in deck and "NLGEOM" not in deck and deck.count("*END STEP") == 1
+    assert max(abs(float(s.split(",")[3])) for s in _section(deck, "*NODE, NSET=NALL")) == 0.0
+    loads = [s.split(",") for s in _section(deck, "*CLOAD")]
+    assert len(loads) == 2 * ny + 1 and all(int(d) == 1 for _, d, _ in loads)
+    assert math.isclose(sum(float(v) for _, _, v in loads), -1.0, rel_tol=1e-12)
+
+
+def test_dat_parsers_on_a_sample():
+    dat = """
+ total force (fx,fy,fz) for set LOADED and time  0.5000000E+00
+
+       -2.000000E+04  1.0E-10 -2.0E-09
+
+ displacements (vx,vy,vz) for set MIDSPAN and time  0.5000000E+00
+
+        32 -1.000000E+00  0.000000E+00  3.500000E+01
+
+     B U C K L I N G   F A C T O R   O U T P U T
+
+ MODE NO       BUCKLING
+                FACTOR
+
+      1   0.2183450E+05
+      2   0.4400000E+05
+
+"""
+    assert cc.parse_reactions(dat) == [(0.5, -20000.0)]
+    assert cc.parse_displacements(dat) == [(0.5, [-1.0, 0.0, 35.0])]
+    assert cc.parse_buckling_factors(dat) == [21834.5, 44000.0]
+
+
+def test_script_skips_without_ccx(monkeypatch, capsys):
+    monkeypatch.setattr(cc.shutil, "which", lambda name: None)
+    assert cc.main([]) == 0
+    assert "skipped" in capsys.readouterr().out
+    assert cc.calculix_row() is None
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(shutil.which("ccx") is None, reason="CalculiX (ccx) not installed")
+def test_ccx_runs_buckle_and_nlgeom_on_the_chosen_mesh():
+    b = cc.buckling_load(12, 2)
+    assert abs(b["error"]) < 0.015  # 21 834.5 N, +1.13 % with CalculiX 2.20
+    st = cc.static_run(12, 2)
+    assert st["increments"] > 20
+    assert abs(st["force_at_end_N"] / cc.ELASTICA_60 - 1.0) < 0.02  # 25 524 N
+    assert st["midspan_deflection_at_end_mm"] > 50.0
