@@ -86,8 +86,9 @@ def test_static_arch_passes_its_limit_point():
         d = np.loadtxt(Path(tmp) / "history.csv", delimiter=",", skiprows=1)
     assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(1.0)
     lim = s["limit_load"]
-    # 5 x 47 particles: -4.9 % against the elastica with extension and shear (45.3 kN)
-    assert lim["value"] == pytest.approx(45298.5, rel=0.06)
+    # 5 x 47 particles (h = 1.3 spacing): 43 649 N, -3.6 % against the elastica with extension
+    # and shear (45.3 kN); the explicit 10 ms run of the same model gives 43 873 N
+    assert lim["value"] == pytest.approx(45298.5, rel=0.045)
     assert 40.0 < lim["displacement"] < 55.0
     assert d[-1, 1] == pytest.approx(110.0, rel=1e-3)  # continued to 110 mm
 
@@ -105,3 +106,14 @@ def test_under_supported_static_model_names_the_free_dofs(tmp_path, capsys):
     assert code == 2 and "supports: under-supported" in err
     assert "ux" in err or "uy" in err
     assert not (tmp_path / "out").exists()
+
+
+def test_limit_load_interpolates_sparse_static_samples():
+    from sphshell.results import limit_load
+    D = np.array([0.0, 10.0, 20.0, 30.0, 40.0, 50.0])
+    P = 100.0 - (D - 27.0) ** 2 / 10.0  # peak 100 at D = 27, samples at 20 and 30
+    plain = limit_load(D, P)
+    assert plain["value"] == pytest.approx(P[3]) and plain["displacement"] == 30.0
+    fine = limit_load(D, P, interpolate=True)
+    assert fine["value"] == pytest.approx(100.0) and fine["displacement"] == pytest.approx(27.0)
+    assert fine["index"] == plain["index"]

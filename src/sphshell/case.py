@@ -232,6 +232,7 @@ class StaticSpec(Strict):
     initial_increment: Positive = 0.02
     max_increments: Annotated[int, Field(ge=1)] = 400
     max_iterations: Annotated[int, Field(ge=2)] = 12
+    newton: Literal["modified", "full"] = "modified"
     force_tolerance: Positive = 1e-6
     detect_bifurcation: bool = True
     branch_switch: bool = True

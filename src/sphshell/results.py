@@ -165,13 +165,18 @@ def read_history(path: Path):
     return header, data.reshape(-1, len(header))
 
 
-def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5):
+def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
+               interpolate: bool = False):
     """Maximum load before the load first falls ``drop`` (relative) below its running max.
 
     Dips are only considered once the running maximum exceeds ``significant`` times the
     largest load of the whole history, so early dynamic wiggles are not taken for a limit.
+    With ``interpolate`` (sparse histories: the converged increments of a static path) the
+    maximum is the vertex of the parabola P(D) through the largest sample and its two
+    neighbours, when that parabola is concave and its vertex lies between the neighbours.
     """
     P = np.asarray(load, float)
+    D = np.asarray(displacement, float)
     if P.size == 0 or np.max(P) <= 0:
         return None
     run = np.maximum.accumulate(P)
@@ -179,7 +184,17 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5)
     if after.size == 0:
         return None
     i = int(np.argmax(P[: after[0] + 1]))
-    return {"value": float(P[i]), "displacement": float(np.asarray(displacement)[i]), "index": i}
+    value, at = float(P[i]), float(D[i])
+    if interpolate and 0 < i < len(P) - 1:
+        d3, p3 = D[i - 1:i + 2], P[i - 1:i + 2]
+        if np.all(np.diff(d3) > 0) or np.all(np.diff(d3) < 0):
+            c2, c1, _ = np.polyfit(d3 - d3[1], p3, 2)
+            if c2 < 0:
+                dv = -c1 / (2.0 * c2)
+                if min(d3 - d3[1]) <= dv <= max(d3 - d3[1]):
+                    value = max(value, float(np.polyval([c2, c1, p3[1]], dv)))
+                    at = float(d3[1] + dv)
+    return {"value": value, "displacement": at, "index": i}
 
 
 def make_plots(directory: Path, header, data, plots, title: str):

@@ -83,7 +83,8 @@ def _detect_loads(case, header, data) -> dict:
             out["critical_load"] = {"value": None, "method": spec.method, "error": str(exc)}
     spec = case.output.limit_load
     if spec is not None:
-        res = limit_load(data[:, col[spec.displacement]], data[:, col[spec.load]])
+        res = limit_load(data[:, col[spec.displacement]], data[:, col[spec.load]],
+                         interpolate=case.analysis == "static")
         out["limit_load"] = ({"value": res["value"], "displacement": res["displacement"],
                               "time": float(data[res["index"], 0])} if res else
                              {"value": None, "error": "no drop of the load detected"})
@@ -265,6 +266,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     settings = StaticSettings(lpf_max=sp.lpf_max, method=sp.method,
                               initial_increment=sp.initial_increment,
                               max_increments=sp.max_increments, max_iterations=sp.max_iterations,
+                              newton=sp.newton,
                               force_tolerance=sp.force_tolerance,
                               detect_bifurcation=sp.detect_bifurcation,
                               branch_switch=sp.branch_switch, hourglass=_hourglass(case))

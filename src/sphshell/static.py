@@ -26,15 +26,16 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .boundary import BoundaryArrays, compile_boundary
 from .buckling import _gram_schmidt, reference_state
-from .explicit import Energies, Mechanics, State, Workspace, internal_forces
+from .explicit import Energies, Mechanics, State, Workspace, default_threads, internal_forces
 from .model import Model
-from .tangent import apply_increment, rotation_axes, tangent_and_forces
+from .tangent import apply_increment, generalized_forces_of, rotation_axes, tangent_and_forces
 
 
 @dataclass
@@ -45,8 +46,12 @@ class StaticSettings:
     method: str = "arc_length"  # "arc_length" or "newton" (load/displacement control)
     initial_increment: float = 0.02  # first increment of lambda
     max_increments: int = 400
-    max_iterations: int = 12
-    target_iterations: int = 5
+    max_iterations: int = 12  # tangent factorisations per increment
+    target_iterations: int = 5  # iterations per increment the step control aims at (x 3 for
+    #                             modified Newton)
+    newton: str = "modified"  # "modified": keep the factorised tangent while the residual
+    #                           falls fast enough (refactor_ratio), "full": refactor every iteration
+    refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1|
     force_tolerance: float = 1e-6  # |g| <= tol * max(|reactions|, |f_hat|, 1)
     displacement_tolerance: float = 1e-8  # |du| <= tol * |Delta u|
     min_arc_fraction: float = 1e-4  # smallest ds relative to the first one before giving up
@@ -103,6 +108,44 @@ def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int):
         f"support those degrees of freedom")
 
 
+def factorize(K: sp.spmatrix):
+    """Sparse LU of a symmetric tangent: minimum-degree ordering on K + K^T and symmetric mode
+    (diagonal pivots unless one is below 1e-3 of its column), about twice as fast as the
+    general defaults for these matrices."""
+    return spla.splu(K.tocsc(), permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=1e-3,
+                     options=dict(SymmetricMode=True))
+
+
+class SubmatrixMaps:
+    """K_FF (csc) and K_FP (csr) of tangents that share one sparsity pattern, by gathering the
+    stored entries of K through index maps built once (no fancy indexing per iteration)."""
+
+    def __init__(self, K: sp.csr_matrix, free: np.ndarray, prescribed: np.ndarray):
+        K = K.tocsr()
+        self.indptr, self.indices = K.indptr.copy(), K.indices.copy()
+        tag = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=np.float64), K.indices, K.indptr),
+                            shape=K.shape)
+        ff = tag[free][:, free].tocsc()
+        ff.sort_indices()
+        self.ff = (ff.data.astype(np.int64) - 1, ff.indices, ff.indptr, ff.shape)
+        fp = tag[free][:, prescribed].tocsr()
+        self.fp = (fp.data.astype(np.int64) - 1, fp.indices, fp.indptr, fp.shape)
+
+    def _check(self, K):
+        if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
+            raise ValueError("tangent sparsity pattern changed")
+
+    def free_free(self, K) -> sp.csc_matrix:
+        self._check(K)
+        m, i, p, shape = self.ff
+        return sp.csc_matrix((K.data[m], i, p), shape=shape)
+
+    def free_prescribed(self, K) -> sp.csr_matrix:
+        self._check(K)
+        m, i, p, shape = self.fp
+        return sp.csr_matrix((K.data[m], i, p), shape=shape)
+
+
 class StaticSolver:
     """Equilibrium path of a model under the (scaled) loads and prescribed motions of a case.
 
@@ -131,7 +174,14 @@ class StaticSolver:
         Lc = float(np.mean(model.spacing))
         self.weight = np.tile([1.0, 1.0, 1.0, Lc * Lc, Lc * Lc], n)
         self.u_total = np.zeros(5 * n)  # accumulated generalised displacement (for the norm)
+        self.threads = default_threads(n)
+        self._lu = None
+        self.tangent_current = False
+        if settings.newton not in ("modified", "full"):
+            raise ValueError(f"newton must be 'modified' or 'full', got {settings.newton!r}")
         self._refresh()
+        self._blocks = SubmatrixMaps(self.K, self.free,
+                                     self.constrained & (self.u_hat != 0.0))
         check_supported(self._Kff(), self.free, n)
 
     # ------------------------------------------------------------------ state
@@ -163,12 +213,26 @@ class StaticSolver:
                 axes[a, 1] = np.cross(st.d[a], basis[1])
         return axes
 
-    def _refresh(self):
-        """Forces, tangent and reactions of the current state."""
+    def _refresh(self, tangent: bool = True):
+        """Forces and reactions of the current state, and its tangent (unless tangent is
+        False: modified Newton iterations keep the factorised tangent of an earlier state)."""
         st = self.state
         self._axes = self.axes()
-        self.K, self.f_int, _ = tangent_and_forces(self.mech, st.x, st.d, frames_now=self._axes)
-        internal_forces(self.mech, st.x, st.d, None, self.ws)
+        saved = numba.get_num_threads()
+        numba.set_num_threads(self.threads)
+        try:
+            internal_forces(self.mech, st.x, st.d, None, self.ws)
+        finally:
+            numba.set_num_threads(saved)
+        if tangent:
+            self.K, self.f_int, _ = tangent_and_forces(self.mech, st.x, st.d,
+                                                       frames_now=self._axes,
+                                                       threads=self.threads)
+            self._lu = None  # the factorisation belongs to the previous tangent
+            self.tangent_current = True
+        else:
+            self.f_int = generalized_forces_of(self.ws, self._axes)
+            self.tangent_current = False
         total = self.f_int + self.lpf * self.f_hat
         r = np.where(self.constrained, -total, 0.0).reshape(-1, 5)
         self.ws.reaction_force[:] = r[:, :3]
@@ -188,7 +252,7 @@ class StaticSolver:
 
     _work = 0.0
 
-    def _apply(self, du_free: np.ndarray, dlpf: float):
+    def _apply(self, du_free: np.ndarray, dlpf: float, tangent: bool = True):
         dq = np.zeros_like(self.u_hat)
         dq[self.free] = du_free
         dq[self.constrained] = dlpf * self.u_hat[self.constrained]
@@ -197,7 +261,7 @@ class StaticSolver:
         st.x, st.d, st.R = apply_increment(st.x, st.d, st.R, dq, self._axes)
         self.lpf += dlpf
         self.u_total += dq
-        self._refresh()
+        self._refresh(tangent)
         # external work by trapezoid on the generalised path: loads and support reactions
         new_total = self.f_int + self.lpf * self.f_hat
         ext_old = np.where(self.constrained, -old_total, 0.0) + (self.lpf - dlpf) * self.f_hat
@@ -216,23 +280,37 @@ class StaticSolver:
 
     # ------------------------------------------------------------------ linear algebra
     def _Kff(self):
-        return self.K[self.free][:, self.free].tocsc()
+        if not hasattr(self, "_blocks"):  # during construction
+            return self.K[self.free][:, self.free].tocsc()
+        return self._blocks.free_free(self.K)
 
-    def _load_vector(self, K):
+    def _factor(self):
+        """LU factors of K_FF of the current state (computed once per state)."""
+        if self._lu is None:
+            self._lu = factorize(self._Kff())
+        return self._lu
+
+    def _load_vector(self, K=None):
         q = self.f_hat[self.free].copy()
         P = self.constrained & (self.u_hat != 0.0)
         if np.any(P):
-            q -= self.K[self.free][:, P] @ self.u_hat[P]
+            q -= self._blocks.free_prescribed(self.K) @ self.u_hat[P]
         return q
 
     def lowest_eigenvalue(self):
-        """The eigenvalue of K_FF nearest zero and its mode (shift-invert about 0)."""
+        """The eigenvalue of K_FF nearest zero and its mode (shift-invert about 0, with the
+        factors of K_FF that the next increment reuses)."""
         Kff = self._Kff()
         n = Kff.shape[0]
         if n < 3:
             return float("nan"), None
         try:
-            vals, vecs = spla.eigsh(Kff, k=1, sigma=0.0, which="LM")
+            lu = self._factor()
+        except RuntimeError:
+            return 0.0, None  # singular tangent: exactly at a critical point
+        OPinv = spla.LinearOperator(Kff.shape, matvec=lu.solve, dtype=float)
+        try:
+            vals, vecs = spla.eigsh(Kff, k=1, sigma=0.0, which="LM", OPinv=OPinv)
         except (RuntimeError, spla.ArpackNoConvergence):
             return float("nan"), None
         return float(vals[0]), vecs[:, 0]
@@ -250,9 +328,8 @@ class StaticSolver:
         if monitor is not None:
             monitor(self)
         # first arc length from the first load increment along the initial tangent
-        K = self._Kff()
-        lu = spla.splu(K)
-        q = self._load_vector(K)
+        lu = self._factor()
+        q = self._load_vector()
         du_t = lu.solve(q)
         ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
         ds = ds0
@@ -293,7 +370,8 @@ class StaticSolver:
                 monitor(self)
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
                 break
-            ds = min(ds * math.sqrt(s.target_iterations / max(iters, 1)), s.max_arc_factor * ds0)
+            target = s.target_iterations * (3 if s.newton == "modified" else 1)
+            ds = min(ds * math.sqrt(target / max(iters, 1)), s.max_arc_factor * ds0)
         return res
 
     def _switch_branch(self, mode, ds):
@@ -303,11 +381,18 @@ class StaticSolver:
         self._apply(scale * mode, 0.0)
 
     def _increment(self, ds, prev):
-        """One converged increment of arc length ds (or of lambda for Newton control)."""
+        """One converged increment of arc length ds (or of lambda for Newton control).
+
+        Returns (converged, iterations, (Du, Dlambda)). The predictor uses the factorised tangent
+        of the start state; corrections are Newton iterations which, with newton = "modified",
+        keep that factorisation while the residual falls by at least refactor_ratio per
+        iteration (Crisfield 1981 uses modified Newton-Raphson throughout). At convergence the
+        tangent of the new state is formed (for the eigenvalue check and the next predictor).
+        """
         s = self.settings
-        K = self._Kff()
-        lu = spla.splu(K)
-        q = self._load_vector(K)
+        modified = s.newton == "modified"
+        lu = self._factor()
+        q = self._load_vector()
         du_t = lu.solve(q)
         fixed_lpf = s.method == "newton"
         if fixed_lpf:
@@ -322,31 +407,49 @@ class StaticSolver:
                 dl = s.lpf_max - self.lpf  # last increment: land on lpf_max by Newton
                 fixed_lpf = True
         Du = dl * du_t
-        self._apply(Du, dl)
+        self._apply(Du, dl, tangent=not modified)
         Dl = dl
         scale_f = max(float(np.max(np.abs(self.f_int))), float(np.max(np.abs(self.f_hat))), 1e-30)
-        for it in range(1, s.max_iterations + 1):
+        w = self.weight[self.free]
+        P = self.constrained & (self.u_hat != 0.0)
+        up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
+        factorisations = 1
+        max_total = s.max_iterations * (5 if modified else 1)
+        g_prev = math.inf
+        refactor = not modified
+        for it in range(1, max_total + 1):
             g = self.residual()
             if not np.all(np.isfinite(g)):
                 return False, it, prev
-            K = self._Kff()
-            try:
-                lu = spla.splu(K)
-            except RuntimeError:
-                return False, it, prev
+            gnorm = float(np.max(np.abs(g))) if g.size else 0.0
+            if modified and it > 1 and gnorm > s.refactor_ratio * g_prev:
+                refactor = True
+            g_prev = gnorm
+            if refactor and it > 1:
+                if factorisations >= s.max_iterations:
+                    return False, it, prev
+                if not self.tangent_current:
+                    self._refresh(tangent=True)
+                try:
+                    lu = self._factor()
+                except RuntimeError:
+                    return False, it, prev
+                factorisations += 1
+                if not fixed_lpf:
+                    du_t = lu.solve(self._load_vector())
+                refactor = not modified
             du_g = lu.solve(g)
             if fixed_lpf:
                 dlam = 0.0
             else:
-                du_t = lu.solve(self._load_vector(K))
-                w = self.weight[self.free]
-                P = self.constrained & (self.u_hat != 0.0)
-                up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
                 a = float(np.sum(w * du_t ** 2)) + up
                 b = 2.0 * float(np.sum(w * (Du + du_g) * du_t)) + 2.0 * Dl * up
                 c = float(np.sum(w * (Du + du_g) ** 2)) + Dl * Dl * up - ds * ds
                 disc = b * b - 4 * a * c
                 if disc < 0:
+                    if modified and factorisations < s.max_iterations:
+                        refactor = True  # the stale tangent misses the arc: form a new one
+                        continue
                     return False, it, prev
                 roots = [(-b + math.sqrt(disc)) / (2 * a), (-b - math.sqrt(disc)) / (2 * a)]
                 # Crisfield: the root whose new increment is closest in direction to the old
@@ -354,13 +457,15 @@ class StaticSolver:
                         for r in roots]
                 dlam = roots[int(np.argmax(dots))]
             step = du_g + dlam * du_t
-            self._apply(step, dlam)
+            self._apply(step, dlam, tangent=not modified)
             Du = Du + step
             Dl += dlam
             gn = float(np.max(np.abs(self.residual()))) if self.free.any() else 0.0
-            un = math.sqrt(float(np.sum(self.weight[self.free] * step ** 2)))
-            Un = math.sqrt(float(np.sum(self.weight[self.free] * Du ** 2))) or 1.0
+            un = math.sqrt(float(np.sum(w * step ** 2)))
+            Un = math.sqrt(float(np.sum(w * Du ** 2))) or 1.0
             if gn <= s.force_tolerance * scale_f and un <= max(s.displacement_tolerance * Un,
                                                                 1e-14):
+                if not self.tangent_current:
+                    self._refresh(tangent=True)
                 return True, it, (Du, Dl)
-        return False, s.max_iterations, prev
+        return False, max_total, prev

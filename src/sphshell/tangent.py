@@ -52,7 +52,8 @@ from numba import njit, prange
 from .explicit import Mechanics, Workspace, default_threads, internal_forces
 
 __all__ = ["rotation_axes", "rodrigues_array", "apply_increment", "generalized_forces",
-           "tangent_stiffness", "tangent_and_forces", "director_gradient"]
+           "generalized_forces_of", "tangent_stiffness", "tangent_and_forces",
+           "director_gradient"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -143,6 +144,11 @@ def director_gradient(mech: Mechanics, ws: Workspace) -> np.ndarray:
     S = sp.csr_matrix((np.ones(len(nb.idx)), (nb.idx, np.arange(len(nb.idx)))),
                       shape=(m.n, len(nb.idx)))
     return h + S @ contrib
+
+
+def generalized_forces_of(ws, axes) -> np.ndarray:
+    """-dPi/dq (5n,) from the forces and moments of an internal-force workspace."""
+    return _forces_from_ws(ws, axes)
 
 
 def _forces_from_ws(ws, axes):
