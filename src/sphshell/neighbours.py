@@ -1,19 +1,31 @@
 """Neighbour search, once, in the reference configuration (total Lagrangian).
 
-Pairs (a, b) with |X_a - X_b| < 2 h_ab, h_ab = (h_a + h_b)/2, found with scipy's cKDTree. The
-criterion is symmetric, so b is a neighbour of a exactly when a is a neighbour of b; the lists
-are stored in CSR form (ptr, idx) with, for each pair, the position of the reverse pair. This
-lets every force be gathered per particle (no scatter, no race, deterministic in parallel).
+Pairs (a, b) with |X_a - X_b| < 2 h_ab, h_ab = (h_a + h_b)/2. The criterion is symmetric, so b
+is a neighbour of a exactly when a is a neighbour of b; the lists are stored in CSR form
+(ptr, idx), each list sorted by neighbour index, with, for each pair, the position of the
+reverse pair. This lets every force be gathered per particle (no scatter, no race,
+deterministic in parallel).
+
+The search bins the particles in cubic cells of edge 2 max(h) (cells sorted by a linear key,
+looked up by bisection, so that an empty region of a curved shell's bounding box costs
+nothing) and writes the lists directly into their final arrays in two passes (count, fill):
+no list of candidate pairs is ever held. Neighbour indices and reverse positions are int32
+(a model has fewer than 2^31 pairs; ptr stays int64), which halves the largest arrays of the
+time loop.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+from numba import njit
 
 from .kernel import SUPPORT
+
+INDEX = np.int32  # dtype of idx and rev
+PAIR_BLOCK = 1 << 18  # pairs per block of the vectorised set-up code (bounds its temporaries)
 
 
 @dataclass(frozen=True)
@@ -21,36 +33,142 @@ class NeighbourList:
     """Symmetric neighbour lists in CSR form (self excluded)."""
 
     ptr: np.ndarray  # (n+1,) int64
-    idx: np.ndarray  # (npairs,) int64 neighbour b of pair p
-    rev: np.ndarray  # (npairs,) int64 index of pair (b, a) for pair p = (a, b)
-    owner: np.ndarray  # (npairs,) int64 particle a of pair p
+    idx: np.ndarray  # (npairs,) int32 neighbour b of pair p
+    rev: np.ndarray  # (npairs,) int32 index of pair (b, a) for pair p = (a, b)
 
     @property
     def counts(self) -> np.ndarray:
         return np.diff(self.ptr)
 
+    @property
+    def owner(self) -> np.ndarray:
+        """(npairs,) int64 particle a of pair p (computed on demand, not stored)."""
+        return np.repeat(np.arange(len(self.ptr) - 1, dtype=np.int64), self.counts)
+
+    def blocks(self, size: int = PAIR_BLOCK):
+        """The pairs in consecutive blocks of whole lists, about ``size`` pairs each.
+
+        Yields (pairs, a, b): the slice of the block's pairs, their owners a (int64) and their
+        neighbours b. Vectorised set-up code run block by block gives the same numbers as on
+        all pairs at once (element-wise operations; sums per particle in the same order)
+        while its temporaries stay of the block's size.
+        """
+        ptr = self.ptr
+        n = len(ptr) - 1
+        a0 = 0
+        while a0 < n:
+            a1 = int(np.searchsorted(ptr, ptr[a0] + size, side="right")) - 1
+            a1 = min(max(a1, a0 + 1), n)
+            p0, p1 = int(ptr[a0]), int(ptr[a1])
+            a = np.repeat(np.arange(a0, a1, dtype=np.int64), np.diff(ptr[a0:a1 + 1]))
+            yield slice(p0, p1), a, self.idx[p0:p1]
+            a0 = a1
+
+
+@njit(cache=True)
+def _cell_keys(X, lo, cell, dims):
+    n = X.shape[0]
+    key = np.empty(n, np.int64)
+    for a in range(n):
+        i = int((X[a, 0] - lo[0]) / cell)
+        j = int((X[a, 1] - lo[1]) / cell)
+        k = int((X[a, 2] - lo[2]) / cell)
+        key[a] = (i * dims[1] + j) * dims[2] + k
+    return key
+
+
+@njit(cache=True)
+def _lists(X, h, support, key, order, skey, dims, ptr, idx, fill):
+    """Count (fill=False, counts into ptr[1:]) or write (fill=True) the neighbour lists."""
+    n = X.shape[0]
+    n1, n2 = dims[1], dims[2]
+    for a in range(n):
+        ka = key[a]
+        i = ka // (n1 * n2)
+        j = (ka // n2) % n1
+        k = ka % n2
+        cnt = 0
+        start = ptr[a] if fill else 0
+        for di in range(-1, 2):
+            ii = i + di
+            if ii < 0 or ii >= dims[0]:
+                continue
+            for dj in range(-1, 2):
+                jj = j + dj
+                if jj < 0 or jj >= n1:
+                    continue
+                for dk in range(-1, 2):
+                    kk = k + dk
+                    if kk < 0 or kk >= n2:
+                        continue
+                    c = (ii * n1 + jj) * n2 + kk
+                    s = np.searchsorted(skey, c)
+                    while s < n and skey[s] == c:
+                        b = order[s]
+                        s += 1
+                        if b == a:
+                            continue
+                        d0 = X[b, 0] - X[a, 0]
+                        d1 = X[b, 1] - X[a, 1]
+                        d2 = X[b, 2] - X[a, 2]
+                        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                        if r < support * 0.5 * (h[a] + h[b]):
+                            if fill:
+                                idx[start + cnt] = b
+                            cnt += 1
+        if fill:  # sort the list (insertion sort: lists are short)
+            for p in range(start + 1, start + cnt):
+                v = idx[p]
+                q = p - 1
+                while q >= start and idx[q] > v:
+                    idx[q + 1] = idx[q]
+                    q -= 1
+                idx[q + 1] = v
+        else:
+            ptr[a + 1] = cnt
+
+
+@njit(cache=True)
+def _reverse(ptr, idx, rev):
+    """rev[p] = position of (b, a) in the sorted list of b, by bisection."""
+    n = ptr.shape[0] - 1
+    for a in range(n):
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            lo = ptr[b]
+            hi = ptr[b + 1]
+            while lo < hi:
+                m = (lo + hi) // 2
+                if idx[m] < a:
+                    lo = m + 1
+                else:
+                    hi = m
+            rev[p] = lo
+
 
 def find_neighbours(positions: np.ndarray, h: np.ndarray) -> NeighbourList:
     """All pairs within the kernel support 2 h_ab, in the reference configuration."""
-    positions = np.ascontiguousarray(positions, dtype=float)
-    n = len(positions)
-    tree = cKDTree(positions)
-    pairs = tree.query_pairs(SUPPORT * float(np.max(h)), output_type="ndarray")
-    if len(pairs):
-        i, j = pairs[:, 0], pairs[:, 1]
-        r = np.linalg.norm(positions[i] - positions[j], axis=1)
-        keep = r < SUPPORT * 0.5 * (h[i] + h[j])
-        i, j = i[keep], j[keep]
-    else:
-        i = j = np.zeros(0, dtype=np.int64)
-    a = np.concatenate([i, j]).astype(np.int64)
-    b = np.concatenate([j, i]).astype(np.int64)
-    order = np.lexsort((b, a))
-    a, b = a[order], b[order]
+    X = np.ascontiguousarray(positions, dtype=np.float64)
+    h = np.ascontiguousarray(h, dtype=np.float64)
+    n = len(X)
+    lo = X.min(axis=0)
+    # edge a hair above the largest cut-off, so that rounding in the binning never separates
+    # two neighbours by more than one cell
+    cell = SUPPORT * float(np.max(h)) * (1.0 + 1e-9)
+    dims = (np.floor((X.max(axis=0) - lo) / cell).astype(np.int64) + 1)
+    if float(np.prod(dims.astype(float))) > 2.0 ** 62:
+        raise ValueError("neighbour search: bounding box too large for the cell grid")
+    key = _cell_keys(X, lo, cell, dims)
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
     ptr = np.zeros(n + 1, dtype=np.int64)
-    np.cumsum(np.bincount(a, minlength=n), out=ptr[1:])
-    # reverse pair: position of (b, a) in the sorted list
-    key = a * n + b
-    rkey = b * n + a
-    rev = np.searchsorted(key, rkey).astype(np.int64)
-    return NeighbourList(ptr, b, rev, a)
+    dummy = np.zeros(0, dtype=INDEX)
+    _lists(X, h, SUPPORT, key, order, skey, dims, ptr, dummy, False)
+    np.cumsum(ptr, out=ptr)
+    if ptr[-1] >= np.iinfo(INDEX).max:
+        raise ValueError(f"neighbour search: {ptr[-1]} pairs exceed the int32 indices")
+    idx = np.empty(ptr[-1], dtype=INDEX)
+    _lists(X, h, SUPPORT, key, order, skey, dims, ptr, idx, True)
+    rev = np.empty(ptr[-1], dtype=INDEX)
+    _reverse(ptr, idx, rev)
+    return NeighbourList(ptr, idx, rev)
