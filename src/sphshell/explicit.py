@@ -129,10 +129,14 @@ def default_threads(n: int) -> int:
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
     """k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel."""
     nb = model.neighbours
-    a, b = nb.owner, nb.idx
-    t = 0.5 * (model.thickness[a] + model.thickness[b])
-    Cm = membrane_stiffness(model.material.E, model.material.nu, t)
-    return Cm * model.areas[a] * model.areas[b] * model.pair_kernel / model.pair_distance ** 2
+    X, A = model.positions, model.areas
+    out = np.empty(len(nb.idx))
+    for pairs, a, b in nb.blocks():  # block by block: temporaries of a block's size
+        t = 0.5 * (model.thickness[a] + model.thickness[b])
+        Cm = membrane_stiffness(model.material.E, model.material.nu, t)
+        r = np.linalg.norm(X[b] - X[a], axis=1)
+        out[pairs] = Cm * A[a] * A[b] * model.pair_kernel[pairs] / r ** 2
+    return out
 
 
 @dataclass
@@ -162,7 +166,7 @@ class Mechanics:
         nb = m.neighbours
         mat = m.material
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
-                m.metric_ref, m.curvature_ref, m.shear_ref, m.pair_coords, self.khg,
+                m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, self.khg,
                 m.pair_kernel_slope, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
                 self.density, self.hourglass,
                 self.viscosity, self.sound_speed)
@@ -179,7 +183,7 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) 
     v = np.zeros((n, 3)) if v is None else v
     a = mech.force_args()
     kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                            np.ascontiguousarray(d, float), *a, ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
+                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
                             ws.strains, ws.energy, ws.f_pair, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
     return ws
 

@@ -41,7 +41,10 @@ a power of two is exact, so the sums are unchanged), and the viscosity tests the
 approach velocity before it takes a square root. Rotations are composed with scalar 3x3
 products (no temporary arrays, no BLAS call per particle) and the constraint step uses scratch
 arrays allocated once per ``advance`` call. The inner reductions are not vectorised: that would
-reorder the sums (fastmath), which is not used.
+reorder the sums (fastmath), which is not used. Memory: neighbour indices are int32, and the
+hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
+of b) from the positions and the per-particle inverse bases instead of reading a stored
+(npairs, 3) array and its reverse-pair entry.
 """
 
 import math
@@ -208,7 +211,7 @@ def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref
                           nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
 
 
-def _hourglass_loop(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
                     c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
     n = x.shape[0]
     for a in prange(n):
@@ -224,22 +227,37 @@ def _hourglass_loop(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, m
         Aa = area[a]
         a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
         a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
+        Xa0, Xa1, Xa2 = X[a, 0], X[a, 1], X[a, 2]
+        Ba00, Ba01, Ba02 = basis_inv[a, 0, 0], basis_inv[a, 0, 1], basis_inv[a, 0, 2]
+        Ba10, Ba11, Ba12 = basis_inv[a, 1, 0], basis_inv[a, 1, 1], basis_inv[a, 1, 2]
+        Ba20, Ba21, Ba22 = basis_inv[a, 2, 0], basis_inv[a, 2, 1], basis_inv[a, 2, 2]
         for p in range(_U(ptr[a]), _U(ptr[a + 1])):
             b = _U(idx[p])
             dx0 = x[b, 0] - xa0
             dx1 = x[b, 1] - xa1
             dx2 = x[b, 2] - xa2
             if c_hg > 0.0:
-                c0, c1, c2 = coef[p, 0], coef[p, 1], coef[p, 2]
-                q = _U(rev[p])
-                r0, r1, r2 = coef[q, 0], coef[q, 1], coef[q, 2]
+                # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is the
+                # pair's coordinates, -r those of the reverse pair (Model.pair_coords)
+                DX0 = X[b, 0] - Xa0
+                DX1 = X[b, 1] - Xa1
+                DX2 = X[b, 2] - Xa2
+                c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
+                c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
+                c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
+                r0 = (basis_inv[b, 0, 0] * DX0 + basis_inv[b, 0, 1] * DX1
+                      + basis_inv[b, 0, 2] * DX2)
+                r1 = (basis_inv[b, 1, 0] * DX0 + basis_inv[b, 1, 1] * DX1
+                      + basis_inv[b, 1, 2] * DX2)
+                r2 = (basis_inv[b, 2, 0] * DX0 + basis_inv[b, 2, 1] * DX1
+                      + basis_inv[b, 2, 2] * DX2)
                 # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d
                 e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
-                                  - r0 * grad_x[b, 0, 0] - r1 * grad_x[b, 0, 1] - r2 * d[b, 0])
+                                  + r0 * grad_x[b, 0, 0] + r1 * grad_x[b, 0, 1] + r2 * d[b, 0])
                 e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
-                                  - r0 * grad_x[b, 1, 0] - r1 * grad_x[b, 1, 1] - r2 * d[b, 1])
+                                  + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
                 e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
-                                  - r0 * grad_x[b, 2, 0] - r1 * grad_x[b, 2, 1] - r2 * d[b, 2])
+                                  + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
                 k = c_hg * khg[p]
                 ke0 = k * e0
                 ke1 = k * e1
@@ -297,15 +315,15 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 
 
 @njit(cache=True)
-def hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
-                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
+def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
+                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
     if _serial(x.shape[0]):
-        _hourglass_serial(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
+        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
                           c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
     else:
-        _hourglass_parallel(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
-                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
+                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
 
 
 def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
@@ -447,15 +465,15 @@ def amplitude(kind, ptr, tt, vv, i, t):
 
 
 @njit(cache=True)
-def internal_forces(x, v, d, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref, coef,
-                    khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                    basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
                     grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
                     f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, ptr, idx, rev, coef, khg, c_hg, area, thick, rho, mu_visc,
-                            c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
+                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
 
 
@@ -694,7 +712,7 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
 
 @njit(cache=True)
 def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-            coef, khg, wk, dwk, w_self, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
+            basis_inv, khg, wk, dwk, w_self, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
             mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
             x, v, R, d, omega,
             trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes, rot_naxes, rot_material,
@@ -761,8 +779,8 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
-        internal_forces(x, v, d, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        coef, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+        internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                        basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
                         grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
                         f_cons, tau)
     return t

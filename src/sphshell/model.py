@@ -11,7 +11,14 @@ Everything here is computed once, in the reference configuration (total Lagrangi
   coordinates, at boundary particles too;
 * the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N,
   and the map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
-  the local orthonormal ones (the C = F^-1 Q of Eq. 18).
+  the local orthonormal ones (the C = F^-1 Q of Eq. 18);
+* the inverse of the basis [A1 A2 N], which gives the coordinates of X_b - X_a in that basis
+  (the hourglass control forms them in the time loop; :attr:`Model.pair_coords`).
+
+Per-pair quantities are computed block by block of whole neighbour lists
+(:meth:`NeighbourList.blocks`), so the set-up needs little memory beyond the model itself;
+only what the time loop reads on every step is stored per pair (the gradient weights and the
+reference kernel values), the rest (distances, pair coordinates) is recomputed on demand.
 """
 
 from __future__ import annotations
@@ -58,10 +65,9 @@ class Model:
     metric_ref: np.ndarray  # (n, 2, 2) A_a . A_b
     curvature_ref: np.ndarray  # (n, 2, 2) sym(A_a . D_b)
     shear_ref: np.ndarray  # (n, 2) A_a . N
-    pair_coords: np.ndarray  # (npairs, 3) X_b - X_a in the basis [A1, A2, N] of a
+    basis_ref_inverse: np.ndarray  # (n, 3, 3) [A1 A2 N]^-1: pair coordinates (pair_coords)
     pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
     pair_kernel_slope: np.ndarray  # (npairs,) dW/dr (reference)
-    pair_distance: np.ndarray  # (npairs,)
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
 
@@ -80,11 +86,42 @@ class Model:
         return self.material.rho * self.thickness ** 3 / 12.0 * self.areas
 
     @property
+    def nbytes(self) -> int:
+        """Bytes held by the model's arrays (neighbour lists included)."""
+        nb = self.neighbours
+        return (sum(v.nbytes for v in vars(self).values() if isinstance(v, np.ndarray))
+                + nb.ptr.nbytes + nb.idx.nbytes + nb.rev.nbytes)
+
+    @property
+    def pair_distance(self) -> np.ndarray:
+        """(npairs,) reference distance |X_b - X_a| (computed on demand, not stored)."""
+        out = np.empty(len(self.neighbours.idx))
+        for pairs, a, b in self.neighbours.blocks():
+            out[pairs] = np.linalg.norm(self.positions[b] - self.positions[a], axis=1)
+        return out
+
+    @property
+    def pair_coords(self) -> np.ndarray:
+        """(npairs, 3) X_b - X_a in the basis [A1, A2, N] of a (computed on demand).
+
+        The same products and sums, in the same order, as the hourglass pass of the time
+        loop (:func:`sphshell.kernels.hourglass_and_viscosity`), which forms them on the fly.
+        """
+        out = np.empty((len(self.neighbours.idx), 3))
+        X, Binv = self.positions, self.basis_ref_inverse
+        for pairs, a, b in self.neighbours.blocks():
+            dX = X[b] - X[a]
+            Ba = Binv[a]
+            out[pairs] = (Ba[:, :, 0] * dX[:, 0, None] + Ba[:, :, 1] * dX[:, 1, None]
+                          + Ba[:, :, 2] * dX[:, 2, None])
+        return out
+
+    @property
     def min_pair_distance(self) -> np.ndarray:
         """Distance from each particle to its nearest neighbour."""
-        nb = self.neighbours
         out = np.full(self.n, np.inf)
-        np.minimum.at(out, nb.owner, self.pair_distance)
+        for pairs, a, b in self.neighbours.blocks():
+            np.minimum.at(out, a, np.linalg.norm(self.positions[b] - self.positions[a], axis=1))
         return out
 
 
@@ -109,25 +146,33 @@ def corrected_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     """Randles-Libersky corrected gradient weights G_ab in each tangent plane (Eqs. 4-5).
 
     Returns (G, eigmin): G (npairs, 2) and the smallest eigenvalue of the correction matrix
-    A_a = sum_b (xi_b - xi_a) (x) grad phi_ab of each particle (Eq. 5).
+    A_a = sum_b (xi_b - xi_a) (x) grad phi_ab of each particle (Eq. 5). Computed block by
+    block of pairs (:meth:`NeighbourList.blocks`), the kernel terms once for A, once for G.
     """
-    a, b = nb.owner, nb.idx
-    dX = positions[b] - positions[a]
-    r = np.linalg.norm(dX, axis=1)
-    xi = np.einsum("pk,pk->p", frames[a, 0], dX), np.einsum("pk,pk->p", frames[a, 1], dX)
-    xi = np.stack(xi, axis=1)
-    hab = 0.5 * (h[a] + h[b])
-    slope = cubic_spline_derivative_array(r, hab)
-    w = (-slope / r * areas[b])[:, None] * xi  # grad phi_ab in the tangent plane (Eq. 3)
+    def terms(a, b):
+        dX = positions[b] - positions[a]
+        r = np.linalg.norm(dX, axis=1)
+        xi = np.einsum("pk,pk->p", frames[a, 0], dX), np.einsum("pk,pk->p", frames[a, 1], dX)
+        xi = np.stack(xi, axis=1)
+        hab = 0.5 * (h[a] + h[b])
+        slope = cubic_spline_derivative_array(r, hab)
+        w = (-slope / r * areas[b])[:, None] * xi  # grad phi_ab in the tangent plane (Eq. 3)
+        return xi, w
+
     A = np.zeros((len(positions), 2, 2))
-    np.add.at(A, a, xi[:, :, None] * w[:, None, :])  # Eq. (5): sum (xi_b - xi_a) (x) grad phi
+    for _, a, b in nb.blocks():
+        xi, w = terms(a, b)
+        np.add.at(A, a, xi[:, :, None] * w[:, None, :])  # Eq. (5): sum (xi_b - xi_a) (x) grad phi
     eig = np.full(len(positions), 0.0)
     has = np.diff(nb.ptr) > 0
     eig[has] = np.linalg.eigvalsh(0.5 * (A[has] + np.transpose(A[has], (0, 2, 1))))[:, 0]
     B = np.zeros_like(A)
     ok = eig > 0
     B[ok] = np.linalg.inv(A[ok])
-    G = np.einsum("pij,pj->pi", B[a], w)  # Eq. (4): grad Phi_ab = B grad phi_ab
+    G = np.empty((len(nb.idx), 2))
+    for pairs, a, b in nb.blocks():
+        _, w = terms(a, b)
+        G[pairs] = np.einsum("pij,pj->pi", B[a], w)  # Eq. (4): grad Phi_ab = B grad phi_ab
     return G, eig
 
 
@@ -140,17 +185,22 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     coefficients are the gradient: G_ab = [M^-1 p_ab W_ab V_b]_(1,2), M = sum_b W_ab V_b p (x) p.
     Boundary particles keep second-order accuracy, so a quadratic field (pure bending of a
     strip) has an exact gradient there too. Returns (G, normalised smallest eigenvalue of M).
+    Computed block by block of pairs, like :func:`corrected_gradient_weights`.
     """
-    a, b = nb.owner, nb.idx
-    dX = positions[b] - positions[a]
-    r = np.linalg.norm(dX, axis=1)
-    hab = 0.5 * (h[a] + h[b])
-    s1 = np.einsum("pk,pk->p", frames[a, 0], dX) / h[a]
-    s2 = np.einsum("pk,pk->p", frames[a, 1], dX) / h[a]
-    p = np.stack([s1, s2, s1 * s1, s1 * s2, s2 * s2], axis=1)
-    w = cubic_spline_array(r, hab) * areas[b] * h[a] ** 2
+    def terms(a, b):
+        dX = positions[b] - positions[a]
+        r = np.linalg.norm(dX, axis=1)
+        hab = 0.5 * (h[a] + h[b])
+        s1 = np.einsum("pk,pk->p", frames[a, 0], dX) / h[a]
+        s2 = np.einsum("pk,pk->p", frames[a, 1], dX) / h[a]
+        p = np.stack([s1, s2, s1 * s1, s1 * s2, s2 * s2], axis=1)
+        w = cubic_spline_array(r, hab) * areas[b] * h[a] ** 2
+        return p, w
+
     M = np.zeros((len(positions), 5, 5))
-    np.add.at(M, a, w[:, None, None] * p[:, :, None] * p[:, None, :])
+    for _, a, b in nb.blocks():
+        p, w = terms(a, b)
+        np.add.at(M, a, w[:, None, None] * p[:, :, None] * p[:, None, :])
     eig = np.zeros(len(positions))
     has = np.diff(nb.ptr) > 0
     ev = np.linalg.eigvalsh(M[has])
@@ -158,7 +208,10 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     Minv = np.zeros_like(M)
     ok = eig > 0
     Minv[ok] = np.linalg.inv(M[ok])
-    G = np.einsum("pij,pj->pi", Minv[a][:, :2, :], p * w[:, None]) / h[a][:, None]
+    G = np.empty((len(nb.idx), 2))
+    for pairs, a, b in nb.blocks():
+        p, w = terms(a, b)
+        G[pairs] = np.einsum("pij,pj->pi", Minv[a][:, :2, :], p * w[:, None]) / h[a][:, None]
     return G, eig
 
 
@@ -223,12 +276,21 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     else:
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
-    a, b = nb.owner, nb.idx
-    dX = X[b] - X[a]
     grad_X = np.zeros((n, 3, 2))
-    np.add.at(grad_X, a, dX[:, :, None] * G[:, None, :])
     grad_N = np.zeros((n, 3, 2))
-    np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * G[:, None, :])
+    gsum = np.zeros((n, 2))
+    W = np.empty(len(nb.idx))
+    dW = np.empty(len(nb.idx))
+    for pairs, a, b in nb.blocks():
+        dX = X[b] - X[a]
+        Gp = G[pairs]
+        np.add.at(grad_X, a, dX[:, :, None] * Gp[:, None, :])
+        np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * Gp[:, None, :])
+        np.add.at(gsum, a, Gp)
+        r = np.linalg.norm(dX, axis=1)
+        hab = 0.5 * (h[a] + h[b])
+        W[pairs] = cubic_spline_array(r, hab)
+        dW[pairs] = cubic_spline_derivative_array(r, hab)
     J = np.einsum("nik,nkj->nij", frames[:, :2, :], grad_X)  # J = [t1 t2]^T [A1 A2]
     if np.any(np.abs(np.linalg.det(J)) < 1e-6):
         p = int(np.argmin(np.abs(np.linalg.det(J))))
@@ -238,15 +300,9 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     AD = np.einsum("nka,nkb->nab", grad_X, grad_N)
     curv = 0.5 * (AD + np.transpose(AD, (0, 2, 1)))
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
-    basis3 = np.concatenate([grad_X, Nrm[:, :, None]], axis=2)  # [A1 A2 N]
-    coords = np.linalg.solve(basis3[a], dX[:, :, None])[:, :, 0]
-    r = np.linalg.norm(dX, axis=1)
-    hab = 0.5 * (h[a] + h[b])
-    gsum = np.zeros((n, 2))
-    np.add.at(gsum, a, G)
+    basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
     return Model(X, Nrm, frames, areas, t, material, h, spacing, nb, G, gsum, grad_X, grad_N,
-                 K, metric, curv, shear, coords, cubic_spline_array(r, hab),
-                 cubic_spline_derivative_array(r, hab), r, cells or [], dict(sets or {}))
+                 K, metric, curv, shear, basis_inv, W, dW, cells or [], dict(sets or {}))
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,

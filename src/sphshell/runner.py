@@ -34,9 +34,10 @@ def history_requests(case):
 def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
     m = built.model
     counts = m.neighbours.counts
-    nbytes = sum(getattr(m, f).nbytes for f in ("positions", "grad_weights", "pair_coords",
-                                                "pair_kernel", "basis_ref")) \
-        + m.neighbours.idx.nbytes * 3 + sum(a.nbytes for a in solver.ws.as_tuple())
+    mech, st = solver.mech, solver.state
+    nbytes = (m.nbytes + sum(a.nbytes for a in solver.ws.as_tuple())
+              + sum(a.nbytes for a in (mech.khg, mech.w_self, mech.mass, mech.inertia))
+              + sum(a.nbytes for a in (st.x, st.v, st.R, st.d, st.omega)))
     ts = solver.time_step
     return {
         "particles": m.n, "neighbours_min": int(counts.min()),
