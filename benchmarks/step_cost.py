@@ -1,26 +1,37 @@
-"""Cost of one explicit step: time per particle-neighbour pair on flat plates.
+"""Cost of one explicit step: time per particle-neighbour pair on flat plates, and peak memory.
 
 Builds flat square-ish steel plates of N = 250, 2 500 and 25 000 particles (250 000 with
---large), clamped along one short edge and loaded by a transverse force on the opposite edge,
-and times ``ExplicitSolver.step`` (the whole compiled time loop: three neighbour passes of the
-internal forces, normal filter, velocity update, constraints, configuration update, energy
-accounting) after a warm-up, on 1 thread and on all threads (numba.set_num_threads). The plate
-starts in motion (smooth bending velocity plus a small seeded random part) so that the timed
-steps see a developed state.
+--large; 250 000 and 1 000 000 with --huge), clamped along one short edge and loaded by a
+transverse force on the opposite edge, and times ``ExplicitSolver.step`` (the whole compiled
+time loop: three neighbour passes of the internal forces, normal filter, velocity update,
+constraints, configuration update, energy accounting) after a warm-up, on 1 thread and on all
+threads (numba.set_num_threads). The plate starts in motion (smooth bending velocity plus a
+small seeded random part) so that the timed steps see a developed state.
 
     python benchmarks/step_cost.py            # table
     python benchmarks/step_cost.py --json     # one JSON object
     python benchmarks/step_cost.py --tiny     # one tiny plate, a few steps (smoke test)
     python benchmarks/step_cost.py --large    # adds N = 250 000
+    python benchmarks/step_cost.py --huge     # adds N = 250 000 and 1 000 000
 
-Each time is the best of --repeats batches of ``steps`` steps (about --target seconds each), the
-batches of the thread counts alternating so that a busy phase of a shared machine hits them
-alike. Reported per size: pairs (directed neighbour pairs, sum of the list lengths), steps per
-batch, ns per pair per step, particle-steps per second, microseconds per particle-step, and
-the speedup (1-thread time / all-threads time). The JSON keys ``ns_per_pair_1thread``,
-``ns_per_pair_all_threads``, ``speedup_2threads`` and ``speedup_all_threads`` refer to the
-largest size run (N = 25 000 by default; ``reference_n`` says which); ``speedup_2threads`` is
-null where numba has fewer than 2 threads.
+Each time is the best of --repeats batches of ``steps`` steps (about --target seconds each; at
+most 4 batches from N = 250 000 on), the batches of the thread counts alternating so that a
+busy phase of a shared machine hits them alike. Reported per size: pairs (directed neighbour
+pairs, sum of the list lengths), steps per batch, ns per pair per step, particle-steps per
+second, microseconds per particle-step, the speedup (1-thread time / all-threads time) and the
+peak memory per particle.
+
+Peak memory: for each size from N = 2 500 on (unless --no-memory), a fresh Python process
+imports the package, builds and steps a tiny plate (so that the compiled kernels are loaded),
+notes its resident set size, then builds the plate (geometry, model, solver) and runs a few
+steps on each thread count; the peak resident set size (getrusage) minus the noted one,
+divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000 bytes).
+Sizes whose estimated need exceeds the available memory are skipped.
+
+The JSON keys ``ns_per_pair_1thread``, ``ns_per_pair_all_threads``, ``speedup_2threads``,
+``speedup_all_threads`` and ``peak_bytes_per_particle`` refer to N = 25 000 when it is run
+(else to the largest size; ``reference_n`` says which); ``speedup_2threads`` is null where numba
+has fewer than 2 threads.
 """
 
 from __future__ import annotations
@@ -28,7 +39,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
+import resource
+import subprocess
 import sys
 import time
 
@@ -44,7 +58,10 @@ from sphshell.model import model_from_geometry
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 
 # (nx, ny) of each size; the plate is nx x ny particles at 2 mm spacing
-GRIDS = {50: (10, 5), 250: (25, 10), 2500: (50, 50), 25000: (250, 100), 250000: (500, 500)}
+GRIDS = {50: (10, 5), 250: (25, 10), 2500: (50, 50), 25000: (250, 100), 250000: (500, 500),
+         1000000: (1000, 1000)}
+MEMORY_FROM = 2500  # smallest size whose peak memory is measured (below, noise dominates)
+BYTES_PER_PARTICLE_GUESS = 4000  # for the check that a size fits in the available memory
 SPACING = 2.0  # mm
 THICKNESS = 1.0  # mm
 
@@ -77,6 +94,55 @@ def timed_batch(solver: ExplicitSolver, threads: int, steps: int) -> float:
     t0 = time.perf_counter()
     solver.step(steps)
     return (time.perf_counter() - t0) / steps
+
+
+def resident_bytes() -> int:
+    """Current resident set size of this process (Linux /proc; else the peak so far)."""
+    try:
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except OSError:
+        return peak_resident_bytes()
+
+
+def peak_resident_bytes() -> int:
+    """Peak resident set size of this process (getrusage: kB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return int(peak) if sys.platform == "darwin" else int(peak) * 1024
+
+
+def available_bytes() -> float:
+    """Memory available to a new process (MemAvailable of /proc/meminfo), inf if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return 1024.0 * float(line.split()[1])
+    except OSError:
+        pass
+    return math.inf
+
+
+def peak_memory_child(n: int, thread_counts) -> dict:
+    """In this (fresh) process: peak memory of building and stepping the N-particle plate."""
+    warm = build(50, 1)  # load the compiled kernels, allocate the thread pool
+    for k in thread_counts:
+        timed_batch(warm, k, 2)
+    del warm
+    base = resident_bytes()
+    solver = build(n, thread_counts[0])
+    for k in thread_counts:
+        timed_batch(solver, k, 3)
+    peak = peak_resident_bytes()
+    return {"n": n, "baseline_bytes": base, "peak_bytes": peak,
+            "peak_bytes_per_particle": (peak - base) / n}
+
+
+def peak_memory(n: int) -> float | None:
+    """Peak bytes per particle of the N-particle plate, measured in a fresh process."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--peak-memory", str(n)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+    return json.loads(out.stdout)["peak_bytes_per_particle"]
 
 
 def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int) -> dict:
@@ -113,27 +179,44 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--tiny", action="store_true", help="only a tiny plate, a few steps")
     ap.add_argument("--large", action="store_true", help="add N = 250 000")
+    ap.add_argument("--huge", action="store_true", help="add N = 250 000 and 1 000 000")
+    ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     ap.add_argument("--target", type=float, default=0.25, help="seconds per timed batch")
     ap.add_argument("--repeats", type=int, default=8, help="timed batches per thread count")
+    ap.add_argument("--peak-memory", type=int, metavar="N", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
 
     nmax = numba.config.NUMBA_NUM_THREADS
     thread_counts = [1] + ([2] if nmax >= 2 else []) + ([nmax] if nmax > 2 else [])
+    if a.peak_memory:  # child process of peak_memory()
+        print(json.dumps(peak_memory_child(a.peak_memory, thread_counts)))
+        return None
     if a.tiny:
         sizes, target, repeats, min_steps = [50], 0.02, 2, 5
     else:
-        sizes = [250, 2500, 25000] + ([250000] if a.large else [])
+        sizes = [250, 2500, 25000] + ([250000] if a.large or a.huge else []) \
+            + ([1000000] if a.huge else [])
         target, repeats, min_steps = a.target, a.repeats, 5
-    rows = [measure(n, thread_counts, target, repeats, min_steps) for n in sizes]
+    skipped = [n for n in sizes if 2.0 * BYTES_PER_PARTICLE_GUESS * n > available_bytes()]
+    sizes = [n for n in sizes if n not in skipped]
+    rows = []
+    for n in sizes:
+        row = measure(n, thread_counts, target, repeats if n < 250000 else min(repeats, 4),
+                      min_steps)
+        measured = not (a.tiny or a.no_memory) and n >= MEMORY_FROM
+        row["peak_bytes_per_particle"] = peak_memory(n) if measured else None
+        rows.append(row)
     numba.set_num_threads(nmax)
 
-    ref = rows[-1]
+    ref = next((r for r in rows if r["n"] == 25000), rows[-1])
     out = {
         "reference_n": ref["n"],
         "ns_per_pair_1thread": ref["ns_per_pair_1"],
         "ns_per_pair_all_threads": ref[f"ns_per_pair_{nmax}"],
         "speedup_2threads": (ref["s_per_step_1"] / ref["s_per_step_2"]) if nmax >= 2 else None,
         "speedup_all_threads": ref["s_per_step_1"] / ref[f"s_per_step_{nmax}"],
+        "peak_bytes_per_particle": ref["peak_bytes_per_particle"],
+        "skipped_sizes": skipped,
         "threads_all": nmax,
         "thread_counts": thread_counts,
         "sizes": rows,
@@ -146,15 +229,22 @@ def main(argv=None):
     print(f"explicit step cost, flat clamped plates; numba {numba.__version__}, "
           f"{nmax} thread(s) available")
     print(f"{'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
-          f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}")
+          f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}"
+          f" | {'peak':>7}")
     print(f"{'':>8} {'':>9} {'':>6} | {'1 thread':>12} {f'{nmax} thr':>8} | "
-          f"{'1 thread':>16} {f'{nmax} thr':>9} | {'1 thread':>16} {f'{nmax} thr':>8} | {'':>7}")
+          f"{'1 thread':>16} {f'{nmax} thr':>9} | {'1 thread':>16} {f'{nmax} thr':>8} | {'':>7}"
+          f" | {'kB/part':>7}")
     for r in rows:
+        mem = r["peak_bytes_per_particle"]
         print(f"{r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | {r['ns_per_pair_1']:>12.1f} "
               f"{r[f'ns_per_pair_{nmax}']:>8.1f} | {r['particle_steps_per_s_1']:>16.3e} "
               f"{r[f'particle_steps_per_s_{nmax}']:>9.3e} | {r['us_per_particle_step_1']:>16.3f} "
               f"{r[f'us_per_particle_step_{nmax}']:>8.3f} | "
-              f"{r['s_per_step_1'] / r[f's_per_step_{nmax}']:>7.2f}")
+              f"{r['s_per_step_1'] / r[f's_per_step_{nmax}']:>7.2f} | "
+              + (f"{mem / 1e3:>7.2f}" if mem is not None else f"{'-':>7}"))
+    for n in skipped:
+        print(f"{n:>8} skipped: needs about {2 * BYTES_PER_PARTICLE_GUESS * n / 1e9:.1f} GB, "
+              f"{available_bytes() / 1e9:.1f} GB available")
     return out
 
 
