@@ -4,7 +4,7 @@ the Euler column in CalculiX where ccx is installed (item e, benchmarks/calculix
 Each measurement runs in a fresh Python process so that JIT compilation is counted: once with
 the Numba cache emptied (cold) and once with it warm. Prints a table; --json writes one object.
 
-    python benchmarks/paper_cases.py [--json] [--skip-cold]
+    python benchmarks/paper_cases.py [--json] [--skip-cold] [--arch-ladder]
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from calculix_column import calculix_row, format_row  # benchmarks/ (the script's own folder)
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, also when imported
+from calculix_column import calculix_row, format_row  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -36,7 +37,27 @@ def clear_numba_cache():
             f.unlink()
 
 
-def run(case: Path) -> float:
+def run(case: Path):
+    """(end-to-end wall time, the solver's own wall time) of one run in a fresh process."""
+    wall, summary = run_with_summary(case)
+    return wall, summary.get("wall_time_s")
+
+
+ARCH_LADDER = ("5x47", "9x93", "13x139")
+
+
+def static_variant(case: Path, directory: Path) -> Path:
+    """The case file with ``analysis = "static"`` added after its name (amplitudes ignored)."""
+    lines = case.read_text().splitlines()
+    i = next(k for k, line in enumerate(lines) if line.startswith("name = "))
+    lines[i] = lines[i][:-1] + '_static"'
+    lines.insert(i + 1, 'analysis = "static"')
+    out = directory / (case.stem + "_static.toml")
+    out.write_text("\n".join(lines) + "\n")
+    return out
+
+
+def run_with_summary(case: Path):
     with tempfile.TemporaryDirectory() as out:
         t0 = time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "sphshell.cli", "run", str(case), "--out", out,
@@ -44,14 +65,32 @@ def run(case: Path) -> float:
         wall = time.perf_counter() - t0
         if r.returncode != 0:
             raise SystemExit(f"{case} failed:\n{r.stderr}")
-        summary = json.loads((Path(out) / "summary.json").read_text())
-    return wall, summary.get("wall_time_s")
+        return wall, json.loads((Path(out) / "summary.json").read_text())
+
+
+def arch_ladder(sizes=ARCH_LADDER):
+    """Static arc length against the quasi-static (30 ms) explicit run of the same arch model:
+    wall times (end to end, compile cache warm) and limit loads, per resolution."""
+    rows = []
+    folder = ROOT / "examples" / "semicircular_arch"
+    with tempfile.TemporaryDirectory() as tmp:
+        for size in sizes:
+            ex_wall, ex = run_with_summary(folder / f"arch_{size}_30ms.toml")
+            st_wall, st = run_with_summary(static_variant(folder / f"arch_{size}.toml",
+                                                          Path(tmp)))
+            rows.append({"model": size, "explicit_30ms_s": ex_wall, "static_s": st_wall,
+                         "ratio": st_wall / ex_wall,
+                         "explicit_limit_load": ex.get("limit_load", {}).get("value"),
+                         "static_limit_load": st.get("limit_load", {}).get("value")})
+    return rows
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-cold", action="store_true")
+    ap.add_argument("--arch-ladder", action="store_true",
+                    help="static vs 30 ms explicit arch at 5x47, 9x93, 13x139 (~15 min)")
     a = ap.parse_args()
     rows = {}
     for name, case in CASES.items():
@@ -67,6 +106,8 @@ def main():
     st = rows["semicircular_arch (static arc length, 5x47)"]["warm_total_s"]
     ccx = calculix_row({"wall_s": rows[next(iter(CASES))]["warm_total_s"]})  # None: no ccx
     result = {"cases": rows, "arch_static_over_explicit": st / ex, "calculix_column": ccx}
+    if a.arch_ladder:
+        result["arch_static_vs_quasistatic_explicit"] = arch_ladder()
     if a.json:
         print(json.dumps(result, indent=2))
         return
@@ -74,7 +115,11 @@ def main():
     for name, r in rows.items():
         cold = f"{r['cold_total_s']:9.1f}" if r["cold_total_s"] else f"{'-':>9s}"
         print(f"{name:48s} {cold} {r['warm_total_s']:9.1f} {r['solver_s']:10.1f}")
-    print(f"static / explicit wall time, arch 5x47: {st / ex:.2f} (target <= 0.1)")
+    print(f"static / explicit (3 ms) wall time, arch 5x47: {st / ex:.2f} (target <= 0.1)")
+    for r in result.get("arch_static_vs_quasistatic_explicit", []):
+        print(f"arch {r['model']:>7s}: static {r['static_s']:7.1f} s, explicit 30 ms "
+              f"{r['explicit_30ms_s']:7.1f} s, ratio {r['ratio']:.3f} (target <= 0.1); limit "
+              f"loads {r['static_limit_load']:.0f} / {r['explicit_limit_load']:.0f} N")
     print(format_row(ccx) if ccx else "ccx (CalculiX) not installed: CalculiX row skipped")
 
 
