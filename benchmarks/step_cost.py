@@ -23,10 +23,13 @@ peak memory per particle.
 
 Peak memory: for each size from N = 2 500 on (unless --no-memory), a fresh Python process
 imports the package, builds and steps a tiny plate (so that the compiled kernels are loaded),
-notes its resident set size, then builds the plate (geometry, model, solver) and runs a few
-steps on each thread count; the peak resident set size (getrusage) minus the noted one,
-divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000 bytes).
-Sizes whose estimated need exceeds the available memory are skipped.
+resets its peak resident set size (Linux: /proc/self/clear_refs, so that a transient of the
+warm-up, such as compiling a kernel whose cache is missing, does not count) and notes its
+resident set size, then builds the plate (geometry, model, solver) and runs a few steps on each
+thread count; the peak resident set size (VmHWM; getrusage where it cannot be reset) minus the
+noted one, divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000
+bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. Sizes whose estimated need
+exceeds the available memory are skipped.
 
 The JSON keys ``ns_per_pair_1thread``, ``ns_per_pair_all_threads``, ``speedup_2threads``,
 ``speedup_all_threads`` and ``peak_bytes_per_particle`` refer to N = 25 000 when it is run
@@ -62,6 +65,7 @@ GRIDS = {50: (10, 5), 250: (25, 10), 2500: (50, 50), 25000: (250, 100), 250000: 
          1000000: (1000, 1000)}
 MEMORY_FROM = 2500  # smallest size whose peak memory is measured (below, noise dominates)
 BYTES_PER_PARTICLE_GUESS = 4000  # for the check that a size fits in the available memory
+TARGET_BYTES_PER_PARTICLE = 1500  # peak memory target of an explicit run
 SPACING = 2.0  # mm
 THICKNESS = 1.0  # mm
 
@@ -105,8 +109,26 @@ def resident_bytes() -> int:
         return peak_resident_bytes()
 
 
+def reset_peak_resident() -> bool:
+    """Reset the peak resident set size to the current one (Linux >= 4.0); False if unable."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+        return True
+    except OSError:
+        return False
+
+
 def peak_resident_bytes() -> int:
-    """Peak resident set size of this process (getrusage: kB on Linux, bytes on macOS)."""
+    """Peak resident set size of this process since start or since reset_peak_resident
+    (VmHWM of /proc/self/status; else getrusage: kB on Linux, bytes on macOS)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return 1024 * int(line.split()[1])
+    except OSError:
+        pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(peak) if sys.platform == "darwin" else int(peak) * 1024
 
@@ -129,6 +151,7 @@ def peak_memory_child(n: int, thread_counts) -> dict:
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
+    reset_peak_resident()
     base = resident_bytes()
     solver = build(n, thread_counts[0])
     for k in thread_counts:
@@ -216,6 +239,7 @@ def main(argv=None):
         "speedup_2threads": (ref["s_per_step_1"] / ref["s_per_step_2"]) if nmax >= 2 else None,
         "speedup_all_threads": ref["s_per_step_1"] / ref[f"s_per_step_{nmax}"],
         "peak_bytes_per_particle": ref["peak_bytes_per_particle"],
+        "target_bytes_per_particle": TARGET_BYTES_PER_PARTICLE,
         "skipped_sizes": skipped,
         "threads_all": nmax,
         "thread_counts": thread_counts,
@@ -230,10 +254,10 @@ def main(argv=None):
           f"{nmax} thread(s) available")
     print(f"{'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
           f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}"
-          f" | {'peak':>7}")
+          f" | {'peak':>7} {'target':>7}")
     print(f"{'':>8} {'':>9} {'':>6} | {'1 thread':>12} {f'{nmax} thr':>8} | "
           f"{'1 thread':>16} {f'{nmax} thr':>9} | {'1 thread':>16} {f'{nmax} thr':>8} | {'':>7}"
-          f" | {'kB/part':>7}")
+          f" | {'kB/part':>7} {'kB/part':>7}")
     for r in rows:
         mem = r["peak_bytes_per_particle"]
         print(f"{r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | {r['ns_per_pair_1']:>12.1f} "
@@ -241,7 +265,8 @@ def main(argv=None):
               f"{r[f'particle_steps_per_s_{nmax}']:>9.3e} | {r['us_per_particle_step_1']:>16.3f} "
               f"{r[f'us_per_particle_step_{nmax}']:>8.3f} | "
               f"{r['s_per_step_1'] / r[f's_per_step_{nmax}']:>7.2f} | "
-              + (f"{mem / 1e3:>7.2f}" if mem is not None else f"{'-':>7}"))
+              + (f"{mem / 1e3:>7.2f}" if mem is not None else f"{'-':>7}")
+              + f" {TARGET_BYTES_PER_PARTICLE / 1e3:>7.2f}")
     for n in skipped:
         print(f"{n:>8} skipped: needs about {2 * BYTES_PER_PARTICLE_GUESS * n / 1e9:.1f} GB, "
               f"{available_bytes() / 1e9:.1f} GB available")
