@@ -22,7 +22,6 @@ import numpy as np
 
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
-from .kernel import cubic_spline_array
 from .material import membrane_stiffness
 from .model import Model
 
@@ -127,49 +126,60 @@ def default_threads(n: int) -> int:
 
 
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
-    """k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel."""
+    """(npairs,) k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel.
+
+    The time loop forms it pair by pair (:func:`sphshell.kernels.hourglass_stiffness`); this
+    array, the same numbers, is computed on demand for the tangent.
+    """
     nb = model.neighbours
-    X, A = model.positions, model.areas
+    X, A, W = model.positions, model.areas, model.pair_kernel
+    cm_per_t = membrane_stiffness(model.material.E, model.material.nu, 1.0)
     out = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():  # block by block: temporaries of a block's size
         t = 0.5 * (model.thickness[a] + model.thickness[b])
-        Cm = membrane_stiffness(model.material.E, model.material.nu, t)
-        r = np.linalg.norm(X[b] - X[a], axis=1)
-        out[pairs] = Cm * A[a] * A[b] * model.pair_kernel[pairs] / r ** 2
+        dX = X[b] - X[a]
+        rr = dX[:, 0] * dX[:, 0] + dX[:, 1] * dX[:, 1] + dX[:, 2] * dX[:, 2]
+        out[pairs] = cm_per_t * t * A[a] * A[b] * W[pairs] / rr  # as the time loop forms it
     return out
 
 
 @dataclass
 class Mechanics:
-    """Everything the compiled force function needs: model arrays and settings."""
+    """Everything the compiled force function needs: model arrays and settings.
+
+    No per-pair array beyond the model's: the kernel slopes and the hourglass pair
+    stiffnesses are formed in the compiled loops from the reference positions.
+    """
 
     model: Model
     mass: np.ndarray
     inertia: np.ndarray
     hourglass: float
     viscosity: float
-    khg: np.ndarray = field(init=False)
-    w_self: np.ndarray = field(init=False)
     density: float = field(init=False)  # mass density including mass scaling
     sound_speed: float = field(init=False)  # membrane wave speed c of Eq. (8)
 
     def __post_init__(self):
         m = self.model
         mat = m.material
-        self.khg = hourglass_pair_stiffness(m)
-        self.w_self = cubic_spline_array(np.zeros(m.n), m.h) * m.areas
         self.density = float(np.mean(self.mass / (m.thickness * m.areas)))
         self.sound_speed = math.sqrt(mat.E / (self.density * (1.0 - mat.nu ** 2)))
 
+    @property
+    def khg(self) -> np.ndarray:
+        """(npairs,) hourglass pair stiffness (computed on demand, not stored)."""
+        return hourglass_pair_stiffness(self.model)
+
     def force_args(self):
+        """The arguments of :func:`sphshell.kernels.internal_forces` after X (up to the
+        workspace arrays)."""
         m = self.model
         nb = m.neighbours
         mat = m.material
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
-                m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, self.khg,
-                m.pair_kernel_slope, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
-                self.density, self.hourglass,
-                self.viscosity, self.sound_speed)
+                m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel,
+                m.h, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, self.density,
+                self.hourglass, self.viscosity, self.sound_speed)
 
 
 def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) -> Workspace:
@@ -356,13 +366,15 @@ class ExplicitSolver:
     def step(self, nsteps: int):
         s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state
         numba.set_num_threads(self.threads)
-        a = mech.force_args()
+        nb, mat = m.neighbours, m.material
         st.t = kernels.advance(
-            int(nsteps), self.dt, st.t, m.positions, m.normals, a[0], a[1], a[2], a[3], a[4],
-            a[5], a[6], a[7], a[8], a[9], a[10], m.pair_kernel, a[11], mech.w_self, m.areas,
-            m.thickness, mech.mass, mech.inertia, a[14], a[15], a[16], a[17], a[18], a[19],
-            a[20], float(s.normal_filter), float(s.damping), bool(s.dynamic_relaxation),
-            st.x, st.v, st.R, st.d, st.omega, *self.boundary.as_tuple(), *ws.as_tuple())
+            int(nsteps), self.dt, st.t, m.positions, m.normals, nb.ptr, nb.idx, nb.rev,
+            m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref, m.curvature_ref,
+            m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
+            mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
+            mech.viscosity, mech.sound_speed, float(s.normal_filter), float(s.damping),
+            bool(s.dynamic_relaxation), st.x, st.v, st.R, st.d, st.omega,
+            *self.boundary.as_tuple(), *ws.as_tuple())
         self.step_count += int(nsteps)
 
     @property

@@ -10,6 +10,7 @@ import numpy as np
 from numba import njit
 
 SUPPORT = 2.0  # kernel support radius in units of h
+SIGMA_2D = 10.0 / (7.0 * math.pi)  # normalisation of Eq. (2): sigma = SIGMA_2D / h^2
 
 
 @njit(cache=True)

@@ -44,7 +44,11 @@ arrays allocated once per ``advance`` call. The inner reductions are not vectori
 reorder the sums (fastmath), which is not used. Memory: neighbour indices are int32, and the
 hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
 of b) from the positions and the per-particle inverse bases instead of reading a stored
-(npairs, 3) array and its reverse-pair entry.
+(npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
+k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
+behind the rest of the pair's work) and, for approaching pairs only, the kernel slope dW/dr of
+the viscosity (a square root; one division gives both 1/r and 1/h_ab). The kernel values W_ab
+stay stored: the normal filter would pay a square root and a division per pair for them.
 """
 
 import math
@@ -53,6 +57,7 @@ import types
 import numpy as np
 from numba import njit, prange
 
+from .kernel import SIGMA_2D, cubic_spline
 from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contravariant_tensor,
                          to_local_tensor)
 from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
@@ -211,9 +216,19 @@ def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref
                           nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
 
 
-def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
-                    c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
+@njit(cache=True, inline="always")
+def _spline_slope(q, inv_h):
+    """dW/dr of Eq. (2) from q = r/h and 1/h (no division): sigma/h (3 (1 - q)_+^2 -
+    3/4 (2 - q)_+^2), sigma = 10 / (7 pi h^2), the two pieces of Eq. (2) without branches."""
+    a = max(2.0 - q, 0.0)
+    b = max(1.0 - q, 0.0)
+    return SIGMA_2D * inv_h * inv_h * inv_h * (3.0 * b * b - 0.75 * a * a)
+
+
+def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
+                    mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg):
     n = x.shape[0]
+    cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
     for a in prange(n):
         fx = fy = fz = 0.0
         vx = vy = vz = 0.0
@@ -224,6 +239,7 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
         va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
         ta = thick[a]
+        ha = h[a]
         Aa = area[a]
         a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
         a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
@@ -236,12 +252,16 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
             dx0 = x[b, 0] - xa0
             dx1 = x[b, 1] - xa1
             dx2 = x[b, 2] - xa2
+            # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness and
+            # the kernel slope are formed from it (and the stored kernel W_ab), not stored
+            DX0 = X[b, 0] - Xa0
+            DX1 = X[b, 1] - Xa1
+            DX2 = X[b, 2] - Xa2
+            rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
+            tab = 0.5 * (ta + thick[b])
             if c_hg > 0.0:
                 # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is the
                 # pair's coordinates, -r those of the reverse pair (Model.pair_coords)
-                DX0 = X[b, 0] - Xa0
-                DX1 = X[b, 1] - Xa1
-                DX2 = X[b, 2] - Xa2
                 c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
                 c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
                 c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
@@ -258,7 +278,8 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
                                   + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
                 e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
                                   + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
-                k = c_hg * khg[p]
+                # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
+                k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
                 ke0 = k * e0
                 ke1 = k * e1
                 ke2 = k * e2
@@ -286,10 +307,14 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
                 wd = w0 * dx0 + w1 * dx1 + w2 * dx2
                 if wd > 0.0:
                     r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                    th = -wd / r
+                    hab = 0.5 * (ha + h[b])
+                    u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
+                    inv_r = u * hab
+                    inv_h = u * r
+                    th = -wd * inv_r
                     pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
-                    tb = 0.5 * (ta + thick[b])
-                    coefv = rho * tb * Aa * area[b] * pi_ab * (-dwk[p]) / r
+                    dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
+                    coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
                     vx -= coefv * dx0  # pushes a away from b
                     vy -= coefv * dx1
                     vz -= coefv * dx2
@@ -315,15 +340,20 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 
 
 @njit(cache=True)
-def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
-    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
+def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg):
+    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
+
+    The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
+    viscosity are formed pair by pair from the reference positions, the smoothing lengths and
+    the stored kernel values wk (one division per pair, none per approaching pair beyond the
+    viscosity's own), not read from per-pair arrays."""
     if _serial(x.shape[0]):
-        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
-                          c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
+                          mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
     else:
-        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
 
 
 def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
@@ -466,14 +496,14 @@ def amplitude(kind, ptr, tt, vv, i, t):
 
 @njit(cache=True)
 def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                    basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                    basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
                     grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
                     f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
 
 
@@ -555,11 +585,11 @@ def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
         _update_parallel(dt, N0, x, v_new, omega_new, R, d)
 
 
-def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work):
+def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work):
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
-        ws = w_self[a]  # phi_aa = W(0, h_a) A_a: the particle itself is in its neighbourhood
+        ws = cubic_spline(0.0, h[a]) * area[a]  # phi_aa = W(0, h_a) A_a: a is a neighbour too
         s0 = ws * d[a, 0]
         s1 = ws * d[a, 1]
         s2 = ws * d[a, 2]
@@ -611,7 +641,7 @@ _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 
 @njit(cache=True)
-def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
+def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_tmp, tau, work):
     """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
     in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
     particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
@@ -623,10 +653,10 @@ def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
     (energy it removes) is returned per particle in ``work``.
     """
     if _serial(d.shape[0]):
-        _filter_average_serial(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
+        _filter_average_serial(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work)
         _filter_rotate_serial(rot_free, N0, R, d, d_tmp, tau, work)
     else:
-        _filter_average_parallel(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
+        _filter_average_parallel(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work)
         _filter_rotate_parallel(rot_free, N0, R, d, d_tmp, tau, work)
 
 
@@ -712,7 +742,7 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
 
 @njit(cache=True)
 def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-            basis_inv, khg, wk, dwk, w_self, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
+            basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
             mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
             x, v, R, d, omega,
             trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes, rot_naxes, rot_material,
@@ -775,12 +805,12 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
         omega[:] = omega_new
         _update_configuration(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
-            _normal_filter(alpha_filter, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
+            _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, d_tmp,
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
         internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
                         grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
                         f_cons, tau)
     return t

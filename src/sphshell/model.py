@@ -17,8 +17,10 @@ Everything here is computed once, in the reference configuration (total Lagrangi
 
 Per-pair quantities are computed block by block of whole neighbour lists
 (:meth:`NeighbourList.blocks`), so the set-up needs little memory beyond the model itself;
-only what the time loop reads on every step is stored per pair (the gradient weights and the
-reference kernel values), the rest (distances, pair coordinates) is recomputed on demand.
+only the gradient weights and the reference kernel values are stored per pair (with the
+neighbour lists); what else the time loop needs per pair (reference distances, kernel slopes,
+pair coordinates, hourglass stiffnesses) it forms from the positions and per-particle arrays,
+and the properties below recompute on demand.
 """
 
 from __future__ import annotations
@@ -67,7 +69,6 @@ class Model:
     shear_ref: np.ndarray  # (n, 2) A_a . N
     basis_ref_inverse: np.ndarray  # (n, 3, 3) [A1 A2 N]^-1: pair coordinates (pair_coords)
     pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
-    pair_kernel_slope: np.ndarray  # (npairs,) dW/dr (reference)
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
 
@@ -98,6 +99,17 @@ class Model:
         out = np.empty(len(self.neighbours.idx))
         for pairs, a, b in self.neighbours.blocks():
             out[pairs] = np.linalg.norm(self.positions[b] - self.positions[a], axis=1)
+        return out
+
+    @property
+    def pair_kernel_slope(self) -> np.ndarray:
+        """(npairs,) reference kernel slope dW/dr (computed on demand, not stored; the
+        viscosity of the time loop forms it for the approaching pairs)."""
+        out = np.empty(len(self.neighbours.idx))
+        X, h = self.positions, self.h
+        for pairs, a, b in self.neighbours.blocks():
+            r = np.linalg.norm(X[b] - X[a], axis=1)
+            out[pairs] = cubic_spline_derivative_array(r, 0.5 * (h[a] + h[b]))
         return out
 
     @property
@@ -280,17 +292,13 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     grad_N = np.zeros((n, 3, 2))
     gsum = np.zeros((n, 2))
     W = np.empty(len(nb.idx))
-    dW = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
         dX = X[b] - X[a]
         Gp = G[pairs]
         np.add.at(grad_X, a, dX[:, :, None] * Gp[:, None, :])
         np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * Gp[:, None, :])
         np.add.at(gsum, a, Gp)
-        r = np.linalg.norm(dX, axis=1)
-        hab = 0.5 * (h[a] + h[b])
-        W[pairs] = cubic_spline_array(r, hab)
-        dW[pairs] = cubic_spline_derivative_array(r, hab)
+        W[pairs] = cubic_spline_array(np.linalg.norm(dX, axis=1), 0.5 * (h[a] + h[b]))
     J = np.einsum("nik,nkj->nij", frames[:, :2, :], grad_X)  # J = [t1 t2]^T [A1 A2]
     if np.any(np.abs(np.linalg.det(J)) < 1e-6):
         p = int(np.argmin(np.abs(np.linalg.det(J))))
@@ -302,7 +310,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
     return Model(X, Nrm, frames, areas, t, material, h, spacing, nb, G, gsum, grad_X, grad_N,
-                 K, metric, curv, shear, basis_inv, W, dW, cells or [], dict(sets or {}))
+                 K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}))
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,

@@ -36,7 +36,7 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
     counts = m.neighbours.counts
     mech, st = solver.mech, solver.state
     nbytes = (m.nbytes + sum(a.nbytes for a in solver.ws.as_tuple())
-              + sum(a.nbytes for a in (mech.khg, mech.w_self, mech.mass, mech.inertia))
+              + sum(a.nbytes for a in (mech.mass, mech.inertia))
               + sum(a.nbytes for a in (st.x, st.v, st.R, st.d, st.omega)))
     ts = solver.time_step
     return {
