@@ -25,7 +25,12 @@ from numba import njit
 from .kernel import SUPPORT
 
 INDEX = np.int32  # dtype of idx and rev
-PAIR_BLOCK = 1 << 18  # pairs per block of the vectorised set-up code (bounds its temporaries)
+# pairs per block of the vectorised set-up code: about a sixteenth of the pairs, between these
+# bounds, so that its temporaries (a few hundred bytes per pair of the block) stay small next to
+# the model at every size while the Python overhead per block stays negligible
+PAIR_BLOCK = 1 << 16
+MIN_PAIR_BLOCK = 1 << 11
+BLOCK_FRACTION = 16
 
 
 @dataclass(frozen=True)
@@ -45,8 +50,9 @@ class NeighbourList:
         """(npairs,) int64 particle a of pair p (computed on demand, not stored)."""
         return np.repeat(np.arange(len(self.ptr) - 1, dtype=np.int64), self.counts)
 
-    def blocks(self, size: int = PAIR_BLOCK):
-        """The pairs in consecutive blocks of whole lists, about ``size`` pairs each.
+    def blocks(self, size: int | None = None):
+        """The pairs in consecutive blocks of whole lists, about ``size`` pairs each (default:
+        npairs / BLOCK_FRACTION, between MIN_PAIR_BLOCK and PAIR_BLOCK).
 
         Yields (pairs, a, b): the slice of the block's pairs, their owners a (int64) and their
         neighbours b. Vectorised set-up code run block by block gives the same numbers as on
@@ -55,6 +61,8 @@ class NeighbourList:
         """
         ptr = self.ptr
         n = len(ptr) - 1
+        if size is None:
+            size = min(PAIR_BLOCK, max(MIN_PAIR_BLOCK, int(ptr[-1]) // BLOCK_FRACTION))
         a0 = 0
         while a0 < n:
             a1 = int(np.searchsorted(ptr, ptr[a0] + size, side="right")) - 1
