@@ -136,9 +136,11 @@ class BoundaryArrays:
     pt_val: np.ndarray
     pt_amp: np.ndarray
     rot_mode: np.ndarray  # (n,) int8: 0 free, 1 axes fixed, 2 all fixed, 3 prescribed
-    rot_axes: np.ndarray  # (n, 3, 3) reference axes of fixed rotations
-    rot_naxes: np.ndarray  # (n,)
-    rot_material: np.ndarray  # (n, 3) bool: the axis turns with the particle (r1, r2)
+    # rotations about fixed axes (rot_mode 1), one row per such particle (few: edges):
+    rot_p: np.ndarray  # (m,) int64 the particles with rot_mode 1, increasing
+    rot_axes: np.ndarray  # (m, 3, 3) reference axes of their fixed rotations
+    rot_naxes: np.ndarray  # (m,) number of fixed axes
+    rot_material: np.ndarray  # (m, 3) bool: the axis turns with the particle (r1, r2)
     pr_p: np.ndarray
     pr_vec: np.ndarray
     pr_amp: np.ndarray
@@ -153,13 +155,22 @@ class BoundaryArrays:
 
     def as_tuple(self):
         return (self.trans_mode, self.pt_p, self.pt_c, self.pt_val, self.pt_amp, self.rot_mode,
-                self.rot_axes, self.rot_naxes, self.rot_material, self.pr_p, self.pr_vec,
-                self.pr_amp, self.ld_p, self.ld_vec, self.ld_amp, self.amp_kind, self.amp_ptr,
-                self.amp_t, self.amp_v)
+                self.rot_p, self.rot_axes, self.rot_naxes, self.rot_material, self.pr_p,
+                self.pr_vec, self.pr_amp, self.ld_p, self.ld_vec, self.ld_amp, self.amp_kind,
+                self.amp_ptr, self.amp_t, self.amp_v)
 
     @property
     def constrained_translations(self) -> np.ndarray:
         return self.trans_mode > 0
+
+    def fixed_axes(self, a: int) -> list:
+        """[(axis, material), ...] of a particle with rot_mode 1: its fixed rotation axes in the
+        reference state and whether each turns with the particle."""
+        j = int(np.searchsorted(self.rot_p, a))
+        if j == len(self.rot_p) or self.rot_p[j] != a:
+            return []
+        return [(self.rot_axes[j, i], bool(self.rot_material[j, i]))
+                for i in range(int(self.rot_naxes[j]))]
 
 
 class BoundaryError(ValueError):
@@ -169,9 +180,12 @@ class BoundaryError(ValueError):
 def compile_boundary(model, conditions) -> BoundaryArrays:
     """Turn a list of Support / Prescribed* / Force into the arrays of the time loop."""
     n = model.n
-    frames = model.frames
+    t1 = model.tangent1
+
+    def local_axis(i, k):  # t1 (r1) or t2 = n x t1 (r2) of particle i (Model.frames)
+        return t1[i].copy() if k == 0 else np.cross(model.normals[i], t1[i])
     trans_mode = np.zeros((n, 3), np.int8)
-    rot_fix = [set() for _ in range(n)]  # names of fixed rotational dofs
+    rot_fix: dict[int, set] = {}  # names of fixed rotational dofs of the particles that have any
     amplitudes: list[Amplitude] = []
 
     def amp_id(a: Amplitude) -> int:
@@ -194,8 +208,8 @@ def compile_boundary(model, conditions) -> BoundaryArrays:
                         raise BoundaryError(f"{name} is both fixed and prescribed")
                     trans_mode[p, k] = 1
                 else:
-                    for i in p:
-                        rot_fix[i].add(name)
+                    for i in p.tolist():
+                        rot_fix.setdefault(i, set()).add(name)
         elif isinstance(c, PrescribedDisplacement):
             for name, value in c.components.items():
                 if name not in TRANSLATIONS:
@@ -207,8 +221,8 @@ def compile_boundary(model, conditions) -> BoundaryArrays:
                 for i in p:
                     pt.append((i, k, float(value), amp_id(c.amplitude)))
         elif isinstance(c, PrescribedRotation):
-            for i in p:
-                rot_fix[i].add("prescribed")
+            for i in p.tolist():
+                rot_fix.setdefault(i, set()).add("prescribed")
                 pr.append((i, tuple(map(float, c.vector)), amp_id(c.amplitude)))
         elif isinstance(c, Force):
             vec = np.asarray(c.vector, float)
@@ -218,12 +232,9 @@ def compile_boundary(model, conditions) -> BoundaryArrays:
         else:
             raise BoundaryError(f"unknown condition {c!r}")
     rot_mode = np.zeros(n, np.int8)
-    rot_axes = np.zeros((n, 3, 3))
-    rot_naxes = np.zeros(n, np.int64)
-    rot_material = np.zeros((n, 3), np.bool_)
-    for i, names in enumerate(rot_fix):
-        if not names:
-            continue
+    rot_rows = []  # (particle, [(axis, material), ...]) of rot_mode 1
+    for i in sorted(rot_fix):
+        names = rot_fix[i]
         if "prescribed" in names:
             if len(names) > 1:
                 raise BoundaryError(f"particle {i}: a rotation is both fixed and prescribed")
@@ -236,13 +247,20 @@ def compile_boundary(model, conditions) -> BoundaryArrays:
             continue
         # fixed axes: local ones turn with the particle; the time loop removes the angular
         # velocity along each (Gram-Schmidt against the director, so a drilling axis is inert)
-        axes = [(frames[i, LOCAL_ROTATIONS[nm]], True) for nm in local]
+        axes = [(local_axis(i, LOCAL_ROTATIONS[nm]), True) for nm in local]
         axes += [(np.eye(3)[GLOBAL_ROTATIONS[nm]], False) for nm in glob]
         rot_mode[i] = 1
-        rot_naxes[i] = len(axes)
+        rot_rows.append((i, axes))
+    m = len(rot_rows)
+    rot_p = np.array([i for i, _ in rot_rows], np.int64)
+    rot_axes = np.zeros((m, 3, 3))
+    rot_naxes = np.zeros(m, np.int64)
+    rot_material = np.zeros((m, 3), np.bool_)
+    for k, (_, axes) in enumerate(rot_rows):
+        rot_naxes[k] = len(axes)
         for j, (axis, material) in enumerate(axes):
-            rot_axes[i, j] = axis
-            rot_material[i, j] = material
+            rot_axes[k, j] = axis
+            rot_material[k, j] = material
     kinds = np.array([1 if a.smooth else 0 for a in amplitudes] or [0], np.int64)
     ptr = np.zeros(max(len(amplitudes), 1) + 1, np.int64)
     tt, vv = [], []
@@ -267,7 +285,7 @@ def compile_boundary(model, conditions) -> BoundaryArrays:
                                            (1, np.int64)])
     pr_p, pr_vec, pr_amp = cols(pr, [(1, np.int64), (3, float), (1, np.int64)])
     ld_p, ld_vec, ld_amp = cols(ld, [(1, np.int64), (3, float), (1, np.int64)])
-    return BoundaryArrays(trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes,
+    return BoundaryArrays(trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes,
                           rot_naxes, rot_material, pr_p, pr_vec.reshape(-1, 3), pr_amp, ld_p,
                           ld_vec.reshape(-1, 3), ld_amp, kinds, ptr, np.array(tt, float),
                           np.array(vv, float), amplitudes)

@@ -113,7 +113,7 @@ def constraint_axes(model, bc: BoundaryArrays, d=None):
     fixed = np.zeros((model.n, 2), bool)
     for a in np.flatnonzero(bc.rot_mode == 1):
         # reference state: material axes (r1, r2) are the stored frame vectors (R = I)
-        vecs = [d[a]] + [bc.rot_axes[a, j] for j in range(bc.rot_naxes[a])]
+        vecs = [d[a]] + [ax for ax, _ in bc.fixed_axes(a)]
         basis = _gram_schmidt(vecs)
         if len(basis) >= 2:
             e1 = basis[1]

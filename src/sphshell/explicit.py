@@ -78,42 +78,57 @@ class State:
 
 @dataclass
 class Workspace:
-    """Force and scratch arrays of the compiled loop; after each step they describe the state."""
+    """Force and scratch arrays of the compiled loop; after each step they describe the state.
 
-    grad_x: np.ndarray
-    grad_d: np.ndarray
-    P: np.ndarray
-    Q: np.ndarray
-    S: np.ndarray
+    grad_d and strains are outputs only (the tangent reads them): the explicit solver's
+    workspace has them empty (no rows, allocate(n, outputs=False)) and the compiled passes then
+    skip them; :func:`membrane_strains` recovers the membrane strains from the resultants.
+    """
+
+    grad_x: np.ndarray  # (n, 3, 2) grad x (pass 1, read by pass 2)
+    grad_d: np.ndarray  # (n, 3, 2) grad d, or (0, 3, 2)
+    P: np.ndarray  # (n, 3, 2) dPi/d(grad x) (passes 1-2, read by pass 3)
+    Q: np.ndarray  # (n, 3, 2) dPi/d(grad d)
+    S: np.ndarray  # (n, 3) dPi/dd (own part)
     resultants: np.ndarray  # (n, 8) N11 N22 N12 M11 M22 M12 T1 T2 (local frame)
-    strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local frame)
+    strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local), or (0, 8)
     energy: np.ndarray  # (n,) strain energy per particle
-    f_pair: np.ndarray
-    f_visc: np.ndarray
+    f_visc: np.ndarray  # (n, 3) viscous force
     e_hg: np.ndarray  # (n,) hourglass energy per particle
-    f_cons: np.ndarray  # (n, 3) -dPi/dx
+    f_cons: np.ndarray  # (n, 3) -dPi/dx (elastic + hourglass)
     tau: np.ndarray  # (n, 3) internal moments
-    f_ext: np.ndarray
-    v_new: np.ndarray
-    omega_new: np.ndarray
-    d_tmp: np.ndarray
-    work: np.ndarray
+    f_ext: np.ndarray  # (n, 3) loads of the step
+    v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
+    omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
+    work: np.ndarray  # (n,) normal-filter work per particle
     reaction_force: np.ndarray  # (n, 3)
     reaction_moment: np.ndarray  # (n, 3)
     acc: np.ndarray  # energy accumulators
 
     @classmethod
-    def allocate(cls, n: int) -> "Workspace":
+    def allocate(cls, n: int, outputs: bool = True) -> "Workspace":
+        """Zeroed arrays for n particles; outputs=False leaves grad_d and strains empty."""
         z = np.zeros
-        return cls(z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
-                   z((n, 8)), z(n), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z((n, 3)), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z(6))
+        m = n if outputs else 0
+        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
+                   z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
+                   z((n, 3)), z(n), z((n, 3)), z((n, 3)), z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
-                self.energy, self.f_pair, self.f_visc, self.e_hg, self.f_cons, self.tau,
-                self.f_ext, self.v_new, self.omega_new, self.d_tmp, self.work,
+                self.energy, self.f_visc, self.e_hg, self.f_cons, self.tau,
+                self.f_ext, self.v_new, self.omega_new, self.work,
                 self.reaction_force, self.reaction_moment, self.acc)
+
+
+def membrane_strains(resultants: np.ndarray, model: Model) -> np.ndarray:
+    """(n, 3) local membrane strains eps11 eps22 eps12 from the membrane resultants (Eq. 19
+    inverted: N = C_m [(1 - nu) eps + nu tr(eps) I]), for workspaces without strains."""
+    nu = model.material.nu
+    Cm = membrane_stiffness(model.material.E, nu, model.thickness)
+    N11, N22, N12 = resultants[:, 0], resultants[:, 1], resultants[:, 2]
+    c = Cm * (1.0 - nu * nu)
+    return np.stack([(N11 - nu * N22) / c, (N22 - nu * N11) / c, N12 / (Cm * (1.0 - nu))], axis=1)
 
 
 SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
@@ -193,8 +208,9 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) 
     v = np.zeros((n, 3)) if v is None else v
     a = mech.force_args()
     kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
-                            ws.strains, ws.energy, ws.f_pair, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x,
+                            ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants, ws.strains, ws.energy,
+                            ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
     return ws
 
 
@@ -239,7 +255,7 @@ def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0) -> float
     z = rng.standard_normal((n, 6))
     sm = np.sqrt(np.repeat(mech.mass[:, None], 3, 1))
     si = np.sqrt(np.repeat(mech.inertia[:, None], 3, 1))
-    ws = Workspace.allocate(n)
+    ws = Workspace.allocate(n, outputs=False)
     lam = 0.0
     for _ in range(iterations):
         z /= np.linalg.norm(z)
@@ -358,7 +374,7 @@ class ExplicitSolver:
         self.dt = self.time_step.dt
         self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
         self.state = State.reference(model)
-        self.ws = Workspace.allocate(model.n)
+        self.ws = Workspace.allocate(model.n, outputs=False)
         self.step_count = 0
         self.threads = settings.threads or default_threads(model.n)
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
@@ -406,7 +422,8 @@ class ExplicitSolver:
             if bad.any():
                 return DivergenceError(self.step_count, st.t, int(np.argmax(bad)),
                                        f"non-finite {name}", cause, remedy)
-        strain = np.abs(ws.strains[:, :3]).max(axis=1)
+        eps = ws.strains[:, :3] if len(ws.strains) else membrane_strains(ws.resultants, self.model)
+        strain = np.abs(eps).max(axis=1)
         if strain.max() > strain_limit:
             p = int(np.argmax(strain))
             return DivergenceError(self.step_count, st.t, p,

@@ -103,6 +103,8 @@ def _twins(loop):
 def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
                   kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     n = x.shape[0]
+    keep_grad_d = grad_d.shape[0] == n  # optional outputs: empty arrays skip them
+    keep_strain = strain.shape[0] == n
     for a in prange(n):
         xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
@@ -136,12 +138,13 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         grad_x[a, 0, 1] = a2x
         grad_x[a, 1, 1] = a2y
         grad_x[a, 2, 1] = a2z
-        grad_d[a, 0, 0] = d1x
-        grad_d[a, 1, 0] = d1y
-        grad_d[a, 2, 0] = d1z
-        grad_d[a, 0, 1] = d2x
-        grad_d[a, 1, 1] = d2y
-        grad_d[a, 2, 1] = d2z
+        if keep_grad_d:
+            grad_d[a, 0, 0] = d1x
+            grad_d[a, 1, 0] = d1y
+            grad_d[a, 2, 0] = d1z
+            grad_d[a, 0, 1] = d2x
+            grad_d[a, 1, 1] = d2y
+            grad_d[a, 2, 1] = d2z
         e00, e11, e01 = membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z,
                                         metric_ref[a, 0, 0], metric_ref[a, 1, 1],
                                         metric_ref[a, 0, 1])
@@ -167,14 +170,15 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         res[a, 5] = M01
         res[a, 6] = T0
         res[a, 7] = T1
-        strain[a, 0] = le00
-        strain[a, 1] = le11
-        strain[a, 2] = le01
-        strain[a, 3] = lk00
-        strain[a, 4] = lk11
-        strain[a, 5] = lk01
-        strain[a, 6] = lg0
-        strain[a, 7] = lg1
+        if keep_strain:
+            strain[a, 0] = le00
+            strain[a, 1] = le11
+            strain[a, 2] = le01
+            strain[a, 3] = lk00
+            strain[a, 4] = lk11
+            strain[a, 5] = lk01
+            strain[a, 6] = lg0
+            strain[a, 7] = lg1
         A = area[a]
         energy[a] = 0.5 * A * (N00 * le00 + N11 * le11 + 2.0 * N01 * le01
                                + M00 * lk00 + M11 * lk11 + 2.0 * M01 * lk01
@@ -207,7 +211,10 @@ _strains_parallel, _strains_serial = _twins(_strains_loop)
 @njit(cache=True)
 def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
-    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad)."""
+    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
+
+    grad_d (n, 3, 2) and strain (n, 8) are outputs only (for the tangent and the user): passed
+    with no rows, they are not written (the explicit time loop does not keep them)."""
     if _serial(x.shape[0]):
         _strains_serial(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
                         nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
@@ -226,7 +233,7 @@ def _spline_slope(q, inv_h):
 
 
 def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
-                    mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg):
+                    mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     n = x.shape[0]
     cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
     for a in prange(n):
@@ -318,9 +325,9 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E
                     vx -= coefv * dx0  # pushes a away from b
                     vy -= coefv * dx1
                     vz -= coefv * dx2
-        f_pair[a, 0] = 2.0 * fx
-        f_pair[a, 1] = 2.0 * fy
-        f_pair[a, 2] = 2.0 * fz
+        f_cons[a, 0] = 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
+        f_cons[a, 1] = 2.0 * fy
+        f_cons[a, 2] = 2.0 * fz
         f_visc[a, 0] = vx
         f_visc[a, 1] = vy
         f_visc[a, 2] = vz
@@ -341,7 +348,7 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 
 @njit(cache=True)
 def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg):
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
     The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
@@ -350,13 +357,13 @@ def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, 
     viscosity's own), not read from per-pair arrays."""
     if _serial(x.shape[0]):
         _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
-                          mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
+                          mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
     else:
         _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
 
 
-def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
+def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
     n = d.shape[0]
     for b in prange(n):
         g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
@@ -376,9 +383,9 @@ def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
             h0 += Q[c, 0, 0] * w0 + Q[c, 0, 1] * w1
             h1 += Q[c, 1, 0] * w0 + Q[c, 1, 1] * w1
             h2 += Q[c, 2, 0] * w0 + Q[c, 2, 1] * w1
-        f_cons[b, 0] = f_pair[b, 0] - g0
-        f_cons[b, 1] = f_pair[b, 1] - g1
-        f_cons[b, 2] = f_pair[b, 2] - g2
+        f_cons[b, 0] -= g0  # on the hourglass force of pass 2
+        f_cons[b, 1] -= g1
+        f_cons[b, 2] -= g2
         # m = -d x dPi/dd
         tau[b, 0] = -(d[b, 1] * h2 - d[b, 2] * h1)
         tau[b, 1] = -(d[b, 2] * h0 - d[b, 0] * h2)
@@ -389,12 +396,13 @@ _gather_parallel, _gather_serial = _twins(_gather_loop)
 
 
 @njit(cache=True)
-def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
-    """Pass 3: f_b = -dPi/dx_b (Eq. 21) and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
+def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+    """Pass 3: f_b = -dPi/dx_b (Eq. 21), added to the hourglass force that pass 2 left in f_cons,
+    and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
     if _serial(d.shape[0]):
-        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
     else:
-        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
 # --------------------------------------------------------------------------------------------
@@ -497,14 +505,14 @@ def amplitude(kind, ptr, tt, vv, i, t):
 @njit(cache=True)
 def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
                     basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                    grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                    grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                     f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
     hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_pair, f_visc, e_hg)
-    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,7 +593,7 @@ def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
         _update_parallel(dt, N0, x, v_new, omega_new, R, d)
 
 
-def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work):
+def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work):
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
@@ -610,20 +618,20 @@ def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work):
         n1 = d[a, 1] + alpha * (m1 - d[a, 1])
         n2 = d[a, 2] + alpha * (m2 - d[a, 2])
         nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        d_tmp[a, 0] = n0 / nn
-        d_tmp[a, 1] = n1 / nn
-        d_tmp[a, 2] = n2 / nn
+        d_filtered[a, 0] = n0 / nn
+        d_filtered[a, 1] = n1 / nn
+        d_filtered[a, 2] = n2 / nn
 
 
-def _filter_rotate_loop(rot_free, N0, R, d, d_tmp, tau, work):
+def _filter_rotate_loop(rot_free, N0, R, d, d_filtered, tau, work):
     n = d.shape[0]
     for a in prange(n):
         if not rot_free[a]:
             continue
         # rotation taking d to the filtered normal: axis d x d', angle asin |d x d'|
-        c0 = d[a, 1] * d_tmp[a, 2] - d[a, 2] * d_tmp[a, 1]
-        c1 = d[a, 2] * d_tmp[a, 0] - d[a, 0] * d_tmp[a, 2]
-        c2 = d[a, 0] * d_tmp[a, 1] - d[a, 1] * d_tmp[a, 0]
+        c0 = d[a, 1] * d_filtered[a, 2] - d[a, 2] * d_filtered[a, 1]
+        c1 = d[a, 2] * d_filtered[a, 0] - d[a, 0] * d_filtered[a, 2]
+        c2 = d[a, 0] * d_filtered[a, 1] - d[a, 1] * d_filtered[a, 0]
         sn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
         if sn < 1e-15:
             continue
@@ -641,7 +649,7 @@ _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 
 @njit(cache=True)
-def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_tmp, tau, work):
+def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
     """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
     in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
     particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
@@ -653,16 +661,16 @@ def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_tmp, tau,
     (energy it removes) is returned per particle in ``work``.
     """
     if _serial(d.shape[0]):
-        _filter_average_serial(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work)
-        _filter_rotate_serial(rot_free, N0, R, d, d_tmp, tau, work)
+        _filter_average_serial(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
+        _filter_rotate_serial(rot_free, N0, R, d, d_filtered, tau, work)
     else:
-        _filter_average_parallel(alpha, ptr, idx, wk, h, area, N0, R, d, d_tmp, work)
-        _filter_rotate_parallel(rot_free, N0, R, d, d_tmp, tau, work)
+        _filter_average_parallel(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
+        _filter_rotate_parallel(rot_free, N0, R, d, d_filtered, tau, work)
 
 
 @njit(cache=True)
 def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
                amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel):
     """_apply_constraints with caller-provided scratch arrays basis (4, 3) and Rrel (3, 3)."""
     n = x.shape[0]
@@ -671,44 +679,42 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
             if trans_mode[a, k] == 1:  # fixed
                 reac_f[a, k] = -mass[a] * v_new[a, k] / dt
                 v_new[a, k] = 0.0
-        mode = rot_mode[a]
-        if mode == 0:
-            continue
-        if mode == 2:  # all rotations fixed
+        if rot_mode[a] == 2:  # all rotations fixed
             for k in range(3):
                 reac_m[a, k] = -inertia[a] * omega_new[a, k] / dt
                 omega_new[a, k] = 0.0
-        elif mode == 1:  # rotation about one or two axes fixed: Gram-Schmidt on {d, e1, e2}
-            nb = 0
-            for j in range(-1, rot_naxes[a]):
-                if j < 0:
-                    e0, e1, e2 = d[a, 0], d[a, 1], d[a, 2]
-                elif rot_material[a, j]:  # e = R_a axis
-                    u0, u1, u2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
-                    e0 = R[a, 0, 0] * u0 + R[a, 0, 1] * u1 + R[a, 0, 2] * u2
-                    e1 = R[a, 1, 0] * u0 + R[a, 1, 1] * u1 + R[a, 1, 2] * u2
-                    e2 = R[a, 2, 0] * u0 + R[a, 2, 1] * u1 + R[a, 2, 2] * u2
-                else:
-                    e0, e1, e2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
-                for i in range(nb):
-                    c = e0 * basis[i, 0] + e1 * basis[i, 1] + e2 * basis[i, 2]
-                    e0 -= c * basis[i, 0]
-                    e1 -= c * basis[i, 1]
-                    e2 -= c * basis[i, 2]
-                ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-                if ne > 1e-10:
-                    basis[nb, 0] = e0 / ne
-                    basis[nb, 1] = e1 / ne
-                    basis[nb, 2] = e2 / ne
-                    nb += 1
+    for r in range(len(rot_p)):  # rotation about one or two axes fixed (rot_mode 1)
+        a = rot_p[r]  # Gram-Schmidt on {d, e1, e2}
+        nb = 0
+        for j in range(-1, rot_naxes[r]):
+            if j < 0:
+                e0, e1, e2 = d[a, 0], d[a, 1], d[a, 2]
+            elif rot_material[r, j]:  # e = R_a axis
+                u0, u1, u2 = rot_axes[r, j, 0], rot_axes[r, j, 1], rot_axes[r, j, 2]
+                e0 = R[a, 0, 0] * u0 + R[a, 0, 1] * u1 + R[a, 0, 2] * u2
+                e1 = R[a, 1, 0] * u0 + R[a, 1, 1] * u1 + R[a, 1, 2] * u2
+                e2 = R[a, 2, 0] * u0 + R[a, 2, 1] * u1 + R[a, 2, 2] * u2
+            else:
+                e0, e1, e2 = rot_axes[r, j, 0], rot_axes[r, j, 1], rot_axes[r, j, 2]
+            for i in range(nb):
+                c = e0 * basis[i, 0] + e1 * basis[i, 1] + e2 * basis[i, 2]
+                e0 -= c * basis[i, 0]
+                e1 -= c * basis[i, 1]
+                e2 -= c * basis[i, 2]
+            ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if ne > 1e-10:
+                basis[nb, 0] = e0 / ne
+                basis[nb, 1] = e1 / ne
+                basis[nb, 2] = e2 / ne
+                nb += 1
+        for k in range(3):
+            reac_m[a, k] = 0.0
+        for i in range(1, nb):
+            w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
+                 + omega_new[a, 2] * basis[i, 2])
             for k in range(3):
-                reac_m[a, k] = 0.0
-            for i in range(1, nb):
-                w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
-                     + omega_new[a, 2] * basis[i, 2])
-                for k in range(3):
-                    reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
-                    omega_new[a, k] -= w * basis[i, k]
+                reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
+                omega_new[a, k] -= w * basis[i, k]
     for j in range(len(pt_p)):  # prescribed displacements
         a = pt_p[j]
         k = pt_c[j]
@@ -731,11 +737,11 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
 
 @njit(cache=True)
 def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
-                       pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
-                       amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
+                       pt_amp, rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec,
+                       pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
     """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
     _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
                amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, np.empty((4, 3)),
                np.empty((3, 3)))
 
@@ -745,10 +751,11 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
             basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
             mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
             x, v, R, d, omega,
-            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes, rot_naxes, rot_material,
-            pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t, amp_v,
-            grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg, f_cons, tau,
-            f_ext, v_new, omega_new, d_tmp, work, reac_f, reac_m, acc):
+            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
+            rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
+            amp_v,
+            grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
+            f_ext, v_new, omega_new, work, reac_f, reac_m, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
@@ -768,8 +775,8 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
         _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v,
                               omega, v_new, omega_new)
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-                   rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
-                   amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
+                   rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
+                   amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
         # energy accounting with v_n = (v_{n-1/2} + v_{n+1/2})/2: exact for the kinetic energy
         w_ext = 0.0
         d_visc = 0.0
@@ -805,12 +812,13 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
         omega[:] = omega_new
         _update_configuration(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
-            _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, d_tmp,
+            # filtered directors go to v_new, free once copied to v (no array of their own)
+            _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, v_new,
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
         internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
                         basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                        grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                        grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau)
     return t

@@ -9,8 +9,10 @@ Everything here is computed once, in the reference configuration (total Lagrangi
 * the corrected (Randles-Libersky) gradient weights of Eqs. (4)-(5) in the tangent plane of each
   particle: grad f_a = sum_b (f_b - f_a) G_ab, exact for fields linear in the tangent-plane
   coordinates, at boundary particles too;
-* the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N,
-  and the map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
+* the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N
+  (not stored: the set-up derives the metric, curvature and shear terms from them, and
+  :attr:`Model.basis_ref`, :attr:`Model.normal_grad_ref` recompute them on demand), and the
+  map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
   the local orthonormal ones (the C = F^-1 Q of Eq. 18);
 * the inverse of the basis [A1 A2 N], which gives the coordinates of X_b - X_a in that basis
   (the hourglass control forms them in the time loop; :attr:`Model.pair_coords`).
@@ -52,7 +54,7 @@ class Model:
 
     positions: np.ndarray  # (n, 3) X
     normals: np.ndarray  # (n, 3) N
-    frames: np.ndarray  # (n, 3, 3) rows t1, t2, n  (Eq. 13: Q = [t1; t2; n])
+    tangent1: np.ndarray  # (n, 3) t1 of the local frames (Eq. 13); t2 = n x t1 (frames)
     areas: np.ndarray  # (n,)
     thickness: np.ndarray  # (n,)
     material: ElasticMaterial
@@ -61,8 +63,6 @@ class Model:
     neighbours: NeighbourList
     grad_weights: np.ndarray  # (npairs, 2) G_ab, Eq. (4)
     grad_weight_sums: np.ndarray  # (n, 2) sum_b G_ab
-    basis_ref: np.ndarray  # (n, 3, 2) A_alpha = grad X
-    normal_grad_ref: np.ndarray  # (n, 3, 2) D_alpha = grad N
     to_local: np.ndarray  # (n, 2, 2) K = J^-1
     metric_ref: np.ndarray  # (n, 2, 2) A_a . A_b
     curvature_ref: np.ndarray  # (n, 2, 2) sym(A_a . D_b)
@@ -100,6 +100,26 @@ class Model:
         for pairs, a, b in self.neighbours.blocks():
             out[pairs] = np.linalg.norm(self.positions[b] - self.positions[a], axis=1)
         return out
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(n, 3, 3) local frames, rows t1, t2, n (Eq. 13: Q = [t1; t2; n]); formed on demand
+        from the stored t1 and n (t2 = n x t1, as :func:`local_frames` forms it)."""
+        N, t1 = self.normals, self.tangent1
+        return np.stack([t1, np.cross(N, t1), N], axis=1)
+
+    @property
+    def basis_ref(self) -> np.ndarray:
+        """(n, 3, 2) reference covariant basis A_alpha = grad X (recomputed on demand; the set-up
+        derives the stored per-particle arrays from it)."""
+        return reference_gradients(self.positions, self.normals, self.grad_weights,
+                                   self.neighbours)[0]
+
+    @property
+    def normal_grad_ref(self) -> np.ndarray:
+        """(n, 3, 2) gradient of the reference normal D_alpha = grad N (recomputed on demand)."""
+        return reference_gradients(self.positions, self.normals, self.grad_weights,
+                                   self.neighbours)[1]
 
     @property
     def pair_kernel_slope(self) -> np.ndarray:
@@ -227,6 +247,21 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     return G, eig
 
 
+def reference_gradients(X, N, G, nb: NeighbourList):
+    """(grad X, grad N, sum_b G_ab): A_alpha (n, 3, 2), D_alpha (n, 3, 2) and (n, 2), block by
+    block of pairs (Eq. 4: grad f_a = sum_b (f_b - f_a) G_ab)."""
+    n = len(X)
+    grad_X = np.zeros((n, 3, 2))
+    grad_N = np.zeros((n, 3, 2))
+    gsum = np.zeros((n, 2))
+    for pairs, a, b in nb.blocks():
+        Gp = G[pairs]
+        np.add.at(grad_X, a, (X[b] - X[a])[:, :, None] * Gp[:, None, :])
+        np.add.at(grad_N, a, (N[b] - N[a])[:, :, None] * Gp[:, None, :])
+        np.add.at(gsum, a, Gp)
+    return grad_X, grad_N, gsum
+
+
 def _check_coincident(X, source):
     """Two particles at the same place are an error (duplicate mesh nodes, a slit)."""
     from scipy.spatial import cKDTree
@@ -288,17 +323,10 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     else:
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
-    grad_X = np.zeros((n, 3, 2))
-    grad_N = np.zeros((n, 3, 2))
-    gsum = np.zeros((n, 2))
+    grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
-        dX = X[b] - X[a]
-        Gp = G[pairs]
-        np.add.at(grad_X, a, dX[:, :, None] * Gp[:, None, :])
-        np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * Gp[:, None, :])
-        np.add.at(gsum, a, Gp)
-        W[pairs] = cubic_spline_array(np.linalg.norm(dX, axis=1), 0.5 * (h[a] + h[b]))
+        W[pairs] = cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
     J = np.einsum("nik,nkj->nij", frames[:, :2, :], grad_X)  # J = [t1 t2]^T [A1 A2]
     if np.any(np.abs(np.linalg.det(J)) < 1e-6):
         p = int(np.argmin(np.abs(np.linalg.det(J))))
@@ -309,8 +337,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     curv = 0.5 * (AD + np.transpose(AD, (0, 2, 1)))
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
-    return Model(X, Nrm, frames, areas, t, material, h, spacing, nb, G, gsum, grad_X, grad_N,
-                 K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}))
+    return Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing, nb,
+                 G, gsum, K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}))
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,

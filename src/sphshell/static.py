@@ -197,9 +197,8 @@ class StaticSolver:
     def _rot1_basis(self, a):
         bc, st = self.boundary, self.state
         vecs = [st.d[a]]
-        for j in range(bc.rot_naxes[a]):
-            ax = bc.rot_axes[a, j]
-            vecs.append(st.R[a] @ ax if bc.rot_material[a, j] else ax)
+        for ax, material in bc.fixed_axes(a):
+            vecs.append(st.R[a] @ ax if material else ax)
         return _gram_schmidt(vecs)
 
     def axes(self) -> np.ndarray:
