@@ -13,6 +13,7 @@ linearised discrete model; the smaller of the two limits times the safety factor
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from dataclasses import dataclass, field
@@ -97,7 +98,6 @@ class Workspace:
     e_hg: np.ndarray  # (n,) hourglass energy per particle
     f_cons: np.ndarray  # (n, 3) -dPi/dx (elastic + hourglass)
     tau: np.ndarray  # (n, 3) internal moments
-    f_ext: np.ndarray  # (n, 3) loads of the step
     v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
     omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
     work: np.ndarray  # (n,) normal-filter work per particle
@@ -112,12 +112,12 @@ class Workspace:
         m = n if outputs else 0
         return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
                    z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z((n, 3)), z(n), z((n, 3)), z((n, 3)), z(6))
+                   z(n), z((n, 3)), z((n, 3)), z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
                 self.energy, self.f_visc, self.e_hg, self.f_cons, self.tau,
-                self.f_ext, self.v_new, self.omega_new, self.work,
+                self.v_new, self.omega_new, self.work,
                 self.reaction_force, self.reaction_moment, self.acc)
 
 
@@ -129,6 +129,16 @@ def membrane_strains(resultants: np.ndarray, model: Model) -> np.ndarray:
     N11, N22, N12 = resultants[:, 0], resultants[:, 1], resultants[:, 2]
     c = Cm * (1.0 - nu * nu)
     return np.stack([(N11 - nu * N22) / c, (N22 - nu * N11) / c, N12 / (Cm * (1.0 - nu))], axis=1)
+
+
+def release_freed_memory() -> None:
+    """Hand the heap memory that the set-up freed back to the operating system (glibc's
+    malloc_trim; nothing elsewhere), so that the time loop's resident set is its arrays and not
+    also the freed temporaries of the set-up (about 130 B per particle at N = 25 000)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
@@ -378,6 +388,7 @@ class ExplicitSolver:
         self.step_count = 0
         self.threads = settings.threads or default_threads(model.n)
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+        release_freed_memory()
 
     def step(self, nsteps: int):
         s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state

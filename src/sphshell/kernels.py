@@ -518,12 +518,12 @@ def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
 # --------------------------------------------------------------------------------------------
 # time integration
 # --------------------------------------------------------------------------------------------
-def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega, v_new,
+def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega, v_new,
                     omega_new):
     n = v.shape[0]
     for a in prange(n):
         for k in range(3):
-            f = f_cons[a, k] + f_visc[a, k] + f_ext[a, k] - damping * mass[a] * v[a, k]
+            f = f_cons[a, k] + f_visc[a, k] - damping * mass[a] * v[a, k]
             v_new[a, k] = v[a, k] + dt * f / mass[a]
             omega_new[a, k] = omega[a, k] + dt * (tau[a, k] / inertia[a] - damping * omega[a, k])
         # no drilling degree of freedom: keep omega in the tangent plane of the director
@@ -536,14 +536,15 @@ _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
 
 
 @njit(cache=True)
-def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                           v_new, omega_new):
-    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations)."""
+    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
+    internal and damping forces (the loads are added by :func:`advance`, load by load)."""
     if _serial(v.shape[0]):
-        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                           v_new, omega_new)
     else:
-        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                             v_new, omega_new)
 
 
@@ -755,7 +756,7 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
             rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
             amp_v,
             grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
-            f_ext, v_new, omega_new, work, reac_f, reac_m, acc):
+            v_new, omega_new, work, reac_f, reac_m, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
@@ -766,14 +767,15 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
     rot_free = rot_mode == 0
     basis = np.empty((4, 3))  # scratch of the constraint step
     Rrel = np.empty((3, 3))
+    load_scale = np.empty(len(ld_p))  # amplitude of each load at t (no (n, 3) load array)
     for _ in range(nsteps):
-        f_ext[:] = 0.0
-        for j in range(len(ld_p)):
-            s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
-            for k in range(3):
-                f_ext[ld_p[j], k] += s * ld_vec[j, k]
-        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v,
+        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v,
                               omega, v_new, omega_new)
+        for j in range(len(ld_p)):  # the loads f_ext(t), on the loaded particles only
+            a = ld_p[j]
+            load_scale[j] = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
+            for k in range(3):
+                v_new[a, k] += dt * (load_scale[j] * ld_vec[j, k]) / mass[a]
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                    rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
                    amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
@@ -786,10 +788,14 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
             for k in range(3):
                 vm = 0.5 * (v[a, k] + v_new[a, k])
                 om = 0.5 * (omega[a, k] + omega_new[a, k])
-                w_ext += (f_ext[a, k] + reac_f[a, k]) * vm + reac_m[a, k] * om
+                w_ext += reac_f[a, k] * vm + reac_m[a, k] * om
                 d_visc -= f_visc[a, k] * vm
                 d_damp += damping * (mass[a] * v[a, k] * vm + inertia[a] * omega[a, k] * om)
                 ke += 0.5 * (mass[a] * v_new[a, k] ** 2 + inertia[a] * omega_new[a, k] ** 2)
+        for j in range(len(ld_p)):  # work of the loads
+            a = ld_p[j]
+            for k in range(3):
+                w_ext += load_scale[j] * ld_vec[j, k] * 0.5 * (v[a, k] + v_new[a, k])
         acc[0] += dt * w_ext
         acc[1] += dt * d_visc
         acc[2] += dt * d_damp
