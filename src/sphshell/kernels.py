@@ -48,7 +48,11 @@ of b) from the positions and the per-particle inverse bases instead of reading a
 k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
 behind the rest of the pair's work) and, for approaching pairs only, the kernel slope dW/dr of
 the viscosity (a square root; one division gives both 1/r and 1/h_ab). The kernel values W_ab
-stay stored: the normal filter would pay a square root and a division per pair for them.
+stay stored: forming them in the normal filter too (a square root and a division per pair)
+made the step about 15 % slower. Per particle, the hourglass pass leaves its force in f_cons,
+which the gather pass completes (no separate pair-force array); the filtered directors use
+v_new (free once copied to v); the loads are added to v_new load by load (no (n, 3) load
+array); grad_d and the strains are written only when the caller passes arrays with rows.
 """
 
 import math

@@ -3,7 +3,7 @@
 Everything here is computed once, in the reference configuration (total Lagrangian, Sec. 2):
 
 * local orthonormal frames {t1, t2, n} of Eq. (13), t1 the preferred tangent projected on the
-  tangent plane;
+  tangent plane (t1 and n stored, :attr:`Model.frames` formed on demand);
 * the smoothing length h_a = h_factor * spacing_a;
 * symmetric neighbour lists (:mod:`sphshell.neighbours`);
 * the corrected (Randles-Libersky) gradient weights of Eqs. (4)-(5) in the tangent plane of each
