@@ -13,6 +13,7 @@ linearised discrete model; the smaller of the two limits times the safety factor
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from dataclasses import dataclass, field
@@ -22,7 +23,6 @@ import numpy as np
 
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
-from .kernel import cubic_spline_array
 from .material import membrane_stiffness
 from .model import Model
 
@@ -79,42 +79,66 @@ class State:
 
 @dataclass
 class Workspace:
-    """Force and scratch arrays of the compiled loop; after each step they describe the state."""
+    """Force and scratch arrays of the compiled loop; after each step they describe the state.
 
-    grad_x: np.ndarray
-    grad_d: np.ndarray
-    P: np.ndarray
-    Q: np.ndarray
-    S: np.ndarray
+    grad_d and strains are outputs only (the tangent reads them): the explicit solver's
+    workspace has them empty (no rows, allocate(n, outputs=False)) and the compiled passes then
+    skip them; :func:`membrane_strains` recovers the membrane strains from the resultants.
+    """
+
+    grad_x: np.ndarray  # (n, 3, 2) grad x (pass 1, read by pass 2)
+    grad_d: np.ndarray  # (n, 3, 2) grad d, or (0, 3, 2)
+    P: np.ndarray  # (n, 3, 2) dPi/d(grad x) (passes 1-2, read by pass 3)
+    Q: np.ndarray  # (n, 3, 2) dPi/d(grad d)
+    S: np.ndarray  # (n, 3) dPi/dd (own part)
     resultants: np.ndarray  # (n, 8) N11 N22 N12 M11 M22 M12 T1 T2 (local frame)
-    strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local frame)
+    strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local), or (0, 8)
     energy: np.ndarray  # (n,) strain energy per particle
-    f_pair: np.ndarray
-    f_visc: np.ndarray
+    f_visc: np.ndarray  # (n, 3) viscous force
     e_hg: np.ndarray  # (n,) hourglass energy per particle
-    f_cons: np.ndarray  # (n, 3) -dPi/dx
+    f_cons: np.ndarray  # (n, 3) -dPi/dx (elastic + hourglass)
     tau: np.ndarray  # (n, 3) internal moments
-    f_ext: np.ndarray
-    v_new: np.ndarray
-    omega_new: np.ndarray
-    d_tmp: np.ndarray
-    work: np.ndarray
+    v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
+    omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
+    work: np.ndarray  # (n,) normal-filter work per particle
     reaction_force: np.ndarray  # (n, 3)
     reaction_moment: np.ndarray  # (n, 3)
     acc: np.ndarray  # energy accumulators
 
     @classmethod
-    def allocate(cls, n: int) -> "Workspace":
+    def allocate(cls, n: int, outputs: bool = True) -> "Workspace":
+        """Zeroed arrays for n particles; outputs=False leaves grad_d and strains empty."""
         z = np.zeros
-        return cls(z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
-                   z((n, 8)), z(n), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z((n, 3)), z((n, 3)), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z(6))
+        m = n if outputs else 0
+        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
+                   z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
+                   z(n), z((n, 3)), z((n, 3)), z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
-                self.energy, self.f_pair, self.f_visc, self.e_hg, self.f_cons, self.tau,
-                self.f_ext, self.v_new, self.omega_new, self.d_tmp, self.work,
+                self.energy, self.f_visc, self.e_hg, self.f_cons, self.tau,
+                self.v_new, self.omega_new, self.work,
                 self.reaction_force, self.reaction_moment, self.acc)
+
+
+def membrane_strains(resultants: np.ndarray, model: Model) -> np.ndarray:
+    """(n, 3) local membrane strains eps11 eps22 eps12 from the membrane resultants (Eq. 19
+    inverted: N = C_m [(1 - nu) eps + nu tr(eps) I]), for workspaces without strains."""
+    nu = model.material.nu
+    Cm = membrane_stiffness(model.material.E, nu, model.thickness)
+    N11, N22, N12 = resultants[:, 0], resultants[:, 1], resultants[:, 2]
+    c = Cm * (1.0 - nu * nu)
+    return np.stack([(N11 - nu * N22) / c, (N22 - nu * N11) / c, N12 / (Cm * (1.0 - nu))], axis=1)
+
+
+def release_freed_memory() -> None:
+    """Hand the heap memory that the set-up freed back to the operating system (glibc's
+    malloc_trim; nothing elsewhere), so that the time loop's resident set is its arrays and not
+    also the freed temporaries of the set-up (about 130 B per particle at N = 25 000)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
@@ -127,49 +151,60 @@ def default_threads(n: int) -> int:
 
 
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
-    """k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel."""
+    """(npairs,) k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel.
+
+    The time loop forms it pair by pair (:func:`sphshell.kernels.hourglass_stiffness`); this
+    array, the same numbers, is computed on demand for the tangent.
+    """
     nb = model.neighbours
-    X, A = model.positions, model.areas
+    X, A, W = model.positions, model.areas, model.pair_kernel
+    cm_per_t = membrane_stiffness(model.material.E, model.material.nu, 1.0)
     out = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():  # block by block: temporaries of a block's size
         t = 0.5 * (model.thickness[a] + model.thickness[b])
-        Cm = membrane_stiffness(model.material.E, model.material.nu, t)
-        r = np.linalg.norm(X[b] - X[a], axis=1)
-        out[pairs] = Cm * A[a] * A[b] * model.pair_kernel[pairs] / r ** 2
+        dX = X[b] - X[a]
+        rr = dX[:, 0] * dX[:, 0] + dX[:, 1] * dX[:, 1] + dX[:, 2] * dX[:, 2]
+        out[pairs] = cm_per_t * t * A[a] * A[b] * W[pairs] / rr  # as the time loop forms it
     return out
 
 
 @dataclass
 class Mechanics:
-    """Everything the compiled force function needs: model arrays and settings."""
+    """Everything the compiled force function needs: model arrays and settings.
+
+    No per-pair array beyond the model's: the kernel slopes and the hourglass pair
+    stiffnesses are formed in the compiled loops from the reference positions.
+    """
 
     model: Model
     mass: np.ndarray
     inertia: np.ndarray
     hourglass: float
     viscosity: float
-    khg: np.ndarray = field(init=False)
-    w_self: np.ndarray = field(init=False)
     density: float = field(init=False)  # mass density including mass scaling
     sound_speed: float = field(init=False)  # membrane wave speed c of Eq. (8)
 
     def __post_init__(self):
         m = self.model
         mat = m.material
-        self.khg = hourglass_pair_stiffness(m)
-        self.w_self = cubic_spline_array(np.zeros(m.n), m.h) * m.areas
         self.density = float(np.mean(self.mass / (m.thickness * m.areas)))
         self.sound_speed = math.sqrt(mat.E / (self.density * (1.0 - mat.nu ** 2)))
 
+    @property
+    def khg(self) -> np.ndarray:
+        """(npairs,) hourglass pair stiffness (computed on demand, not stored)."""
+        return hourglass_pair_stiffness(self.model)
+
     def force_args(self):
+        """The arguments of :func:`sphshell.kernels.internal_forces` after X (up to the
+        workspace arrays)."""
         m = self.model
         nb = m.neighbours
         mat = m.material
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
-                m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, self.khg,
-                m.pair_kernel_slope, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
-                self.density, self.hourglass,
-                self.viscosity, self.sound_speed)
+                m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel,
+                m.h, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, self.density,
+                self.hourglass, self.viscosity, self.sound_speed)
 
 
 def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) -> Workspace:
@@ -183,8 +218,9 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) 
     v = np.zeros((n, 3)) if v is None else v
     a = mech.force_args()
     kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
-                            ws.strains, ws.energy, ws.f_pair, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x,
+                            ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants, ws.strains, ws.energy,
+                            ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
     return ws
 
 
@@ -229,7 +265,7 @@ def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0) -> float
     z = rng.standard_normal((n, 6))
     sm = np.sqrt(np.repeat(mech.mass[:, None], 3, 1))
     si = np.sqrt(np.repeat(mech.inertia[:, None], 3, 1))
-    ws = Workspace.allocate(n)
+    ws = Workspace.allocate(n, outputs=False)
     lam = 0.0
     for _ in range(iterations):
         z /= np.linalg.norm(z)
@@ -348,21 +384,24 @@ class ExplicitSolver:
         self.dt = self.time_step.dt
         self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
         self.state = State.reference(model)
-        self.ws = Workspace.allocate(model.n)
+        self.ws = Workspace.allocate(model.n, outputs=False)
         self.step_count = 0
         self.threads = settings.threads or default_threads(model.n)
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+        release_freed_memory()
 
     def step(self, nsteps: int):
         s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state
         numba.set_num_threads(self.threads)
-        a = mech.force_args()
+        nb, mat = m.neighbours, m.material
         st.t = kernels.advance(
-            int(nsteps), self.dt, st.t, m.positions, m.normals, a[0], a[1], a[2], a[3], a[4],
-            a[5], a[6], a[7], a[8], a[9], a[10], m.pair_kernel, a[11], mech.w_self, m.areas,
-            m.thickness, mech.mass, mech.inertia, a[14], a[15], a[16], a[17], a[18], a[19],
-            a[20], float(s.normal_filter), float(s.damping), bool(s.dynamic_relaxation),
-            st.x, st.v, st.R, st.d, st.omega, *self.boundary.as_tuple(), *ws.as_tuple())
+            int(nsteps), self.dt, st.t, m.positions, m.normals, nb.ptr, nb.idx, nb.rev,
+            m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref, m.curvature_ref,
+            m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
+            mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
+            mech.viscosity, mech.sound_speed, float(s.normal_filter), float(s.damping),
+            bool(s.dynamic_relaxation), st.x, st.v, st.R, st.d, st.omega,
+            *self.boundary.as_tuple(), *ws.as_tuple())
         self.step_count += int(nsteps)
 
     @property
@@ -394,7 +433,8 @@ class ExplicitSolver:
             if bad.any():
                 return DivergenceError(self.step_count, st.t, int(np.argmax(bad)),
                                        f"non-finite {name}", cause, remedy)
-        strain = np.abs(ws.strains[:, :3]).max(axis=1)
+        eps = ws.strains[:, :3] if len(ws.strains) else membrane_strains(ws.resultants, self.model)
+        strain = np.abs(eps).max(axis=1)
         if strain.max() > strain_limit:
             p = int(np.argmax(strain))
             return DivergenceError(self.step_count, st.t, p,

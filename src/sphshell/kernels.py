@@ -44,7 +44,15 @@ arrays allocated once per ``advance`` call. The inner reductions are not vectori
 reorder the sums (fastmath), which is not used. Memory: neighbour indices are int32, and the
 hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
 of b) from the positions and the per-particle inverse bases instead of reading a stored
-(npairs, 3) array and its reverse-pair entry.
+(npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
+k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
+behind the rest of the pair's work) and, for approaching pairs only, the kernel slope dW/dr of
+the viscosity (a square root; one division gives both 1/r and 1/h_ab). The kernel values W_ab
+stay stored: forming them in the normal filter too (a square root and a division per pair)
+made the step about 15 % slower. Per particle, the hourglass pass leaves its force in f_cons,
+which the gather pass completes (no separate pair-force array); the filtered directors use
+v_new (free once copied to v); the loads are added to v_new load by load (no (n, 3) load
+array); grad_d and the strains are written only when the caller passes arrays with rows.
 """
 
 import math
@@ -53,6 +61,7 @@ import types
 import numpy as np
 from numba import njit, prange
 
+from .kernel import SIGMA_2D, cubic_spline
 from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contravariant_tensor,
                          to_local_tensor)
 from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
@@ -98,6 +107,8 @@ def _twins(loop):
 def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
                   kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     n = x.shape[0]
+    keep_grad_d = grad_d.shape[0] == n  # optional outputs: empty arrays skip them
+    keep_strain = strain.shape[0] == n
     for a in prange(n):
         xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
@@ -131,12 +142,13 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         grad_x[a, 0, 1] = a2x
         grad_x[a, 1, 1] = a2y
         grad_x[a, 2, 1] = a2z
-        grad_d[a, 0, 0] = d1x
-        grad_d[a, 1, 0] = d1y
-        grad_d[a, 2, 0] = d1z
-        grad_d[a, 0, 1] = d2x
-        grad_d[a, 1, 1] = d2y
-        grad_d[a, 2, 1] = d2z
+        if keep_grad_d:
+            grad_d[a, 0, 0] = d1x
+            grad_d[a, 1, 0] = d1y
+            grad_d[a, 2, 0] = d1z
+            grad_d[a, 0, 1] = d2x
+            grad_d[a, 1, 1] = d2y
+            grad_d[a, 2, 1] = d2z
         e00, e11, e01 = membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z,
                                         metric_ref[a, 0, 0], metric_ref[a, 1, 1],
                                         metric_ref[a, 0, 1])
@@ -162,14 +174,15 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         res[a, 5] = M01
         res[a, 6] = T0
         res[a, 7] = T1
-        strain[a, 0] = le00
-        strain[a, 1] = le11
-        strain[a, 2] = le01
-        strain[a, 3] = lk00
-        strain[a, 4] = lk11
-        strain[a, 5] = lk01
-        strain[a, 6] = lg0
-        strain[a, 7] = lg1
+        if keep_strain:
+            strain[a, 0] = le00
+            strain[a, 1] = le11
+            strain[a, 2] = le01
+            strain[a, 3] = lk00
+            strain[a, 4] = lk11
+            strain[a, 5] = lk01
+            strain[a, 6] = lg0
+            strain[a, 7] = lg1
         A = area[a]
         energy[a] = 0.5 * A * (N00 * le00 + N11 * le11 + 2.0 * N01 * le01
                                + M00 * lk00 + M11 * lk11 + 2.0 * M01 * lk01
@@ -202,7 +215,10 @@ _strains_parallel, _strains_serial = _twins(_strains_loop)
 @njit(cache=True)
 def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
-    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad)."""
+    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
+
+    grad_d (n, 3, 2) and strain (n, 8) are outputs only (for the tangent and the user): passed
+    with no rows, they are not written (the explicit time loop does not keep them)."""
     if _serial(x.shape[0]):
         _strains_serial(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
                         nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
@@ -211,9 +227,19 @@ def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref
                           nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
 
 
-def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
-                    c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
+@njit(cache=True, inline="always")
+def _spline_slope(q, inv_h):
+    """dW/dr of Eq. (2) from q = r/h and 1/h (no division): sigma/h (3 (1 - q)_+^2 -
+    3/4 (2 - q)_+^2), sigma = 10 / (7 pi h^2), the two pieces of Eq. (2) without branches."""
+    a = max(2.0 - q, 0.0)
+    b = max(1.0 - q, 0.0)
+    return SIGMA_2D * inv_h * inv_h * inv_h * (3.0 * b * b - 0.75 * a * a)
+
+
+def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
+                    mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     n = x.shape[0]
+    cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
     for a in prange(n):
         fx = fy = fz = 0.0
         vx = vy = vz = 0.0
@@ -224,6 +250,7 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
         va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
         ta = thick[a]
+        ha = h[a]
         Aa = area[a]
         a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
         a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
@@ -236,12 +263,16 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
             dx0 = x[b, 0] - xa0
             dx1 = x[b, 1] - xa1
             dx2 = x[b, 2] - xa2
+            # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness and
+            # the kernel slope are formed from it (and the stored kernel W_ab), not stored
+            DX0 = X[b, 0] - Xa0
+            DX1 = X[b, 1] - Xa1
+            DX2 = X[b, 2] - Xa2
+            rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
+            tab = 0.5 * (ta + thick[b])
             if c_hg > 0.0:
                 # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is the
                 # pair's coordinates, -r those of the reverse pair (Model.pair_coords)
-                DX0 = X[b, 0] - Xa0
-                DX1 = X[b, 1] - Xa1
-                DX2 = X[b, 2] - Xa2
                 c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
                 c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
                 c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
@@ -258,7 +289,8 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
                                   + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
                 e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
                                   + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
-                k = c_hg * khg[p]
+                # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
+                k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
                 ke0 = k * e0
                 ke1 = k * e1
                 ke2 = k * e2
@@ -286,16 +318,20 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho
                 wd = w0 * dx0 + w1 * dx1 + w2 * dx2
                 if wd > 0.0:
                     r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                    th = -wd / r
+                    hab = 0.5 * (ha + h[b])
+                    u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
+                    inv_r = u * hab
+                    inv_h = u * r
+                    th = -wd * inv_r
                     pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
-                    tb = 0.5 * (ta + thick[b])
-                    coefv = rho * tb * Aa * area[b] * pi_ab * (-dwk[p]) / r
+                    dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
+                    coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
                     vx -= coefv * dx0  # pushes a away from b
                     vy -= coefv * dx1
                     vz -= coefv * dx2
-        f_pair[a, 0] = 2.0 * fx
-        f_pair[a, 1] = 2.0 * fy
-        f_pair[a, 2] = 2.0 * fz
+        f_cons[a, 0] = 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
+        f_cons[a, 1] = 2.0 * fy
+        f_cons[a, 2] = 2.0 * fz
         f_visc[a, 0] = vx
         f_visc[a, 1] = vy
         f_visc[a, 2] = vz
@@ -315,18 +351,23 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 
 
 @njit(cache=True)
-def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg):
-    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise."""
+def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
+    """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
+
+    The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
+    viscosity are formed pair by pair from the reference positions, the smoothing lengths and
+    the stored kernel values wk (one division per pair, none per approaching pair beyond the
+    viscosity's own), not read from per-pair arrays."""
     if _serial(x.shape[0]):
-        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho, mu_visc,
-                          c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
+                          mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
     else:
-        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
+        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
 
 
-def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
+def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
     n = d.shape[0]
     for b in prange(n):
         g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
@@ -346,9 +387,9 @@ def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
             h0 += Q[c, 0, 0] * w0 + Q[c, 0, 1] * w1
             h1 += Q[c, 1, 0] * w0 + Q[c, 1, 1] * w1
             h2 += Q[c, 2, 0] * w0 + Q[c, 2, 1] * w1
-        f_cons[b, 0] = f_pair[b, 0] - g0
-        f_cons[b, 1] = f_pair[b, 1] - g1
-        f_cons[b, 2] = f_pair[b, 2] - g2
+        f_cons[b, 0] -= g0  # on the hourglass force of pass 2
+        f_cons[b, 1] -= g1
+        f_cons[b, 2] -= g2
         # m = -d x dPi/dd
         tau[b, 0] = -(d[b, 1] * h2 - d[b, 2] * h1)
         tau[b, 1] = -(d[b, 2] * h0 - d[b, 0] * h2)
@@ -359,12 +400,13 @@ _gather_parallel, _gather_serial = _twins(_gather_loop)
 
 
 @njit(cache=True)
-def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau):
-    """Pass 3: f_b = -dPi/dx_b (Eq. 21) and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
+def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+    """Pass 3: f_b = -dPi/dx_b (Eq. 21), added to the hourglass force that pass 2 left in f_cons,
+    and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
     if _serial(d.shape[0]):
-        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
     else:
-        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
 # --------------------------------------------------------------------------------------------
@@ -466,26 +508,26 @@ def amplitude(kind, ptr, tt, vv, i, t):
 
 @njit(cache=True)
 def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                    basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                    grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                    basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                    grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                     f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, khg, c_hg, area, thick, rho,
-                            mu_visc, c_sound, dwk, grad_x, P, S, f_pair, f_visc, e_hg)
-    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_pair, f_cons, tau)
+    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
 # --------------------------------------------------------------------------------------------
 # time integration
 # --------------------------------------------------------------------------------------------
-def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega, v_new,
+def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega, v_new,
                     omega_new):
     n = v.shape[0]
     for a in prange(n):
         for k in range(3):
-            f = f_cons[a, k] + f_visc[a, k] + f_ext[a, k] - damping * mass[a] * v[a, k]
+            f = f_cons[a, k] + f_visc[a, k] - damping * mass[a] * v[a, k]
             v_new[a, k] = v[a, k] + dt * f / mass[a]
             omega_new[a, k] = omega[a, k] + dt * (tau[a, k] / inertia[a] - damping * omega[a, k])
         # no drilling degree of freedom: keep omega in the tangent plane of the director
@@ -498,14 +540,15 @@ _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
 
 
 @njit(cache=True)
-def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                           v_new, omega_new):
-    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations)."""
+    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
+    internal and damping forces (the loads are added by :func:`advance`, load by load)."""
     if _serial(v.shape[0]):
-        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                           v_new, omega_new)
     else:
-        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v, omega,
+        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                             v_new, omega_new)
 
 
@@ -555,11 +598,11 @@ def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
         _update_parallel(dt, N0, x, v_new, omega_new, R, d)
 
 
-def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work):
+def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work):
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
-        ws = w_self[a]  # phi_aa = W(0, h_a) A_a: the particle itself is in its neighbourhood
+        ws = cubic_spline(0.0, h[a]) * area[a]  # phi_aa = W(0, h_a) A_a: a is a neighbour too
         s0 = ws * d[a, 0]
         s1 = ws * d[a, 1]
         s2 = ws * d[a, 2]
@@ -580,20 +623,20 @@ def _filter_average_loop(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, wor
         n1 = d[a, 1] + alpha * (m1 - d[a, 1])
         n2 = d[a, 2] + alpha * (m2 - d[a, 2])
         nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-        d_tmp[a, 0] = n0 / nn
-        d_tmp[a, 1] = n1 / nn
-        d_tmp[a, 2] = n2 / nn
+        d_filtered[a, 0] = n0 / nn
+        d_filtered[a, 1] = n1 / nn
+        d_filtered[a, 2] = n2 / nn
 
 
-def _filter_rotate_loop(rot_free, N0, R, d, d_tmp, tau, work):
+def _filter_rotate_loop(rot_free, N0, R, d, d_filtered, tau, work):
     n = d.shape[0]
     for a in prange(n):
         if not rot_free[a]:
             continue
         # rotation taking d to the filtered normal: axis d x d', angle asin |d x d'|
-        c0 = d[a, 1] * d_tmp[a, 2] - d[a, 2] * d_tmp[a, 1]
-        c1 = d[a, 2] * d_tmp[a, 0] - d[a, 0] * d_tmp[a, 2]
-        c2 = d[a, 0] * d_tmp[a, 1] - d[a, 1] * d_tmp[a, 0]
+        c0 = d[a, 1] * d_filtered[a, 2] - d[a, 2] * d_filtered[a, 1]
+        c1 = d[a, 2] * d_filtered[a, 0] - d[a, 0] * d_filtered[a, 2]
+        c2 = d[a, 0] * d_filtered[a, 1] - d[a, 1] * d_filtered[a, 0]
         sn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
         if sn < 1e-15:
             continue
@@ -611,7 +654,7 @@ _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 
 @njit(cache=True)
-def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp, tau, work):
+def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
     """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
     in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
     particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
@@ -623,16 +666,16 @@ def _normal_filter(alpha, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
     (energy it removes) is returned per particle in ``work``.
     """
     if _serial(d.shape[0]):
-        _filter_average_serial(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
-        _filter_rotate_serial(rot_free, N0, R, d, d_tmp, tau, work)
+        _filter_average_serial(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
+        _filter_rotate_serial(rot_free, N0, R, d, d_filtered, tau, work)
     else:
-        _filter_average_parallel(alpha, ptr, idx, wk, area, w_self, N0, R, d, d_tmp, work)
-        _filter_rotate_parallel(rot_free, N0, R, d, d_tmp, tau, work)
+        _filter_average_parallel(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
+        _filter_rotate_parallel(rot_free, N0, R, d, d_filtered, tau, work)
 
 
 @njit(cache=True)
 def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
                amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel):
     """_apply_constraints with caller-provided scratch arrays basis (4, 3) and Rrel (3, 3)."""
     n = x.shape[0]
@@ -641,44 +684,42 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
             if trans_mode[a, k] == 1:  # fixed
                 reac_f[a, k] = -mass[a] * v_new[a, k] / dt
                 v_new[a, k] = 0.0
-        mode = rot_mode[a]
-        if mode == 0:
-            continue
-        if mode == 2:  # all rotations fixed
+        if rot_mode[a] == 2:  # all rotations fixed
             for k in range(3):
                 reac_m[a, k] = -inertia[a] * omega_new[a, k] / dt
                 omega_new[a, k] = 0.0
-        elif mode == 1:  # rotation about one or two axes fixed: Gram-Schmidt on {d, e1, e2}
-            nb = 0
-            for j in range(-1, rot_naxes[a]):
-                if j < 0:
-                    e0, e1, e2 = d[a, 0], d[a, 1], d[a, 2]
-                elif rot_material[a, j]:  # e = R_a axis
-                    u0, u1, u2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
-                    e0 = R[a, 0, 0] * u0 + R[a, 0, 1] * u1 + R[a, 0, 2] * u2
-                    e1 = R[a, 1, 0] * u0 + R[a, 1, 1] * u1 + R[a, 1, 2] * u2
-                    e2 = R[a, 2, 0] * u0 + R[a, 2, 1] * u1 + R[a, 2, 2] * u2
-                else:
-                    e0, e1, e2 = rot_axes[a, j, 0], rot_axes[a, j, 1], rot_axes[a, j, 2]
-                for i in range(nb):
-                    c = e0 * basis[i, 0] + e1 * basis[i, 1] + e2 * basis[i, 2]
-                    e0 -= c * basis[i, 0]
-                    e1 -= c * basis[i, 1]
-                    e2 -= c * basis[i, 2]
-                ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-                if ne > 1e-10:
-                    basis[nb, 0] = e0 / ne
-                    basis[nb, 1] = e1 / ne
-                    basis[nb, 2] = e2 / ne
-                    nb += 1
+    for r in range(len(rot_p)):  # rotation about one or two axes fixed (rot_mode 1)
+        a = rot_p[r]  # Gram-Schmidt on {d, e1, e2}
+        nb = 0
+        for j in range(-1, rot_naxes[r]):
+            if j < 0:
+                e0, e1, e2 = d[a, 0], d[a, 1], d[a, 2]
+            elif rot_material[r, j]:  # e = R_a axis
+                u0, u1, u2 = rot_axes[r, j, 0], rot_axes[r, j, 1], rot_axes[r, j, 2]
+                e0 = R[a, 0, 0] * u0 + R[a, 0, 1] * u1 + R[a, 0, 2] * u2
+                e1 = R[a, 1, 0] * u0 + R[a, 1, 1] * u1 + R[a, 1, 2] * u2
+                e2 = R[a, 2, 0] * u0 + R[a, 2, 1] * u1 + R[a, 2, 2] * u2
+            else:
+                e0, e1, e2 = rot_axes[r, j, 0], rot_axes[r, j, 1], rot_axes[r, j, 2]
+            for i in range(nb):
+                c = e0 * basis[i, 0] + e1 * basis[i, 1] + e2 * basis[i, 2]
+                e0 -= c * basis[i, 0]
+                e1 -= c * basis[i, 1]
+                e2 -= c * basis[i, 2]
+            ne = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
+            if ne > 1e-10:
+                basis[nb, 0] = e0 / ne
+                basis[nb, 1] = e1 / ne
+                basis[nb, 2] = e2 / ne
+                nb += 1
+        for k in range(3):
+            reac_m[a, k] = 0.0
+        for i in range(1, nb):
+            w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
+                 + omega_new[a, 2] * basis[i, 2])
             for k in range(3):
-                reac_m[a, k] = 0.0
-            for i in range(1, nb):
-                w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
-                     + omega_new[a, 2] * basis[i, 2])
-                for k in range(3):
-                    reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
-                    omega_new[a, k] -= w * basis[i, k]
+                reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
+                omega_new[a, k] -= w * basis[i, k]
     for j in range(len(pt_p)):  # prescribed displacements
         a = pt_p[j]
         k = pt_c[j]
@@ -701,24 +742,25 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
 
 @njit(cache=True)
 def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
-                       pt_amp, rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
-                       amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
+                       pt_amp, rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec,
+                       pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
     """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
     _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-               rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
+               rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
                amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, np.empty((4, 3)),
                np.empty((3, 3)))
 
 
 @njit(cache=True)
 def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-            basis_inv, khg, wk, dwk, w_self, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
+            basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
             mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
             x, v, R, d, omega,
-            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_axes, rot_naxes, rot_material,
-            pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t, amp_v,
-            grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg, f_cons, tau,
-            f_ext, v_new, omega_new, d_tmp, work, reac_f, reac_m, acc):
+            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
+            rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
+            amp_v,
+            grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
+            v_new, omega_new, work, reac_f, reac_m, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
@@ -729,17 +771,18 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
     rot_free = rot_mode == 0
     basis = np.empty((4, 3))  # scratch of the constraint step
     Rrel = np.empty((3, 3))
+    load_scale = np.empty(len(ld_p))  # amplitude of each load at t (no (n, 3) load array)
     for _ in range(nsteps):
-        f_ext[:] = 0.0
-        for j in range(len(ld_p)):
-            s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
-            for k in range(3):
-                f_ext[ld_p[j], k] += s * ld_vec[j, k]
-        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, f_ext, tau, d, v,
+        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v,
                               omega, v_new, omega_new)
+        for j in range(len(ld_p)):  # the loads f_ext(t), on the loaded particles only
+            a = ld_p[j]
+            load_scale[j] = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
+            for k in range(3):
+                v_new[a, k] += dt * (load_scale[j] * ld_vec[j, k]) / mass[a]
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
-                   rot_mode, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
-                   amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
+                   rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
+                   amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
         # energy accounting with v_n = (v_{n-1/2} + v_{n+1/2})/2: exact for the kinetic energy
         w_ext = 0.0
         d_visc = 0.0
@@ -749,10 +792,14 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
             for k in range(3):
                 vm = 0.5 * (v[a, k] + v_new[a, k])
                 om = 0.5 * (omega[a, k] + omega_new[a, k])
-                w_ext += (f_ext[a, k] + reac_f[a, k]) * vm + reac_m[a, k] * om
+                w_ext += reac_f[a, k] * vm + reac_m[a, k] * om
                 d_visc -= f_visc[a, k] * vm
                 d_damp += damping * (mass[a] * v[a, k] * vm + inertia[a] * omega[a, k] * om)
                 ke += 0.5 * (mass[a] * v_new[a, k] ** 2 + inertia[a] * omega_new[a, k] ** 2)
+        for j in range(len(ld_p)):  # work of the loads
+            a = ld_p[j]
+            for k in range(3):
+                w_ext += load_scale[j] * ld_vec[j, k] * 0.5 * (v[a, k] + v_new[a, k])
         acc[0] += dt * w_ext
         acc[1] += dt * d_visc
         acc[2] += dt * d_damp
@@ -775,12 +822,13 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
         omega[:] = omega_new
         _update_configuration(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
-            _normal_filter(alpha_filter, ptr, idx, wk, area, w_self, rot_free, N0, R, d, d_tmp,
+            # filtered directors go to v_new, free once copied to v (no array of their own)
+            _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, v_new,
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
         internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, khg, dwk, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                        grad_x, grad_d, P, Q, S, res, strain, energy, f_pair, f_visc, e_hg,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                        grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau)
     return t

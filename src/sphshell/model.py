@@ -3,22 +3,26 @@
 Everything here is computed once, in the reference configuration (total Lagrangian, Sec. 2):
 
 * local orthonormal frames {t1, t2, n} of Eq. (13), t1 the preferred tangent projected on the
-  tangent plane;
+  tangent plane (t1 and n stored, :attr:`Model.frames` formed on demand);
 * the smoothing length h_a = h_factor * spacing_a;
 * symmetric neighbour lists (:mod:`sphshell.neighbours`);
 * the corrected (Randles-Libersky) gradient weights of Eqs. (4)-(5) in the tangent plane of each
   particle: grad f_a = sum_b (f_b - f_a) G_ab, exact for fields linear in the tangent-plane
   coordinates, at boundary particles too;
-* the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N,
-  and the map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
+* the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N
+  (not stored: the set-up derives the metric, curvature and shear terms from them, and
+  :attr:`Model.basis_ref`, :attr:`Model.normal_grad_ref` recompute them on demand), and the
+  map K = J^-1, J = [t1 t2]^T [A1 A2], that turns covariant strain components into
   the local orthonormal ones (the C = F^-1 Q of Eq. 18);
 * the inverse of the basis [A1 A2 N], which gives the coordinates of X_b - X_a in that basis
   (the hourglass control forms them in the time loop; :attr:`Model.pair_coords`).
 
 Per-pair quantities are computed block by block of whole neighbour lists
 (:meth:`NeighbourList.blocks`), so the set-up needs little memory beyond the model itself;
-only what the time loop reads on every step is stored per pair (the gradient weights and the
-reference kernel values), the rest (distances, pair coordinates) is recomputed on demand.
+only the gradient weights and the reference kernel values are stored per pair (with the
+neighbour lists); what else the time loop needs per pair (reference distances, kernel slopes,
+pair coordinates, hourglass stiffnesses) it forms from the positions and per-particle arrays,
+and the properties below recompute on demand.
 """
 
 from __future__ import annotations
@@ -50,7 +54,7 @@ class Model:
 
     positions: np.ndarray  # (n, 3) X
     normals: np.ndarray  # (n, 3) N
-    frames: np.ndarray  # (n, 3, 3) rows t1, t2, n  (Eq. 13: Q = [t1; t2; n])
+    tangent1: np.ndarray  # (n, 3) t1 of the local frames (Eq. 13); t2 = n x t1 (frames)
     areas: np.ndarray  # (n,)
     thickness: np.ndarray  # (n,)
     material: ElasticMaterial
@@ -59,15 +63,12 @@ class Model:
     neighbours: NeighbourList
     grad_weights: np.ndarray  # (npairs, 2) G_ab, Eq. (4)
     grad_weight_sums: np.ndarray  # (n, 2) sum_b G_ab
-    basis_ref: np.ndarray  # (n, 3, 2) A_alpha = grad X
-    normal_grad_ref: np.ndarray  # (n, 3, 2) D_alpha = grad N
     to_local: np.ndarray  # (n, 2, 2) K = J^-1
     metric_ref: np.ndarray  # (n, 2, 2) A_a . A_b
     curvature_ref: np.ndarray  # (n, 2, 2) sym(A_a . D_b)
     shear_ref: np.ndarray  # (n, 2) A_a . N
     basis_ref_inverse: np.ndarray  # (n, 3, 3) [A1 A2 N]^-1: pair coordinates (pair_coords)
     pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
-    pair_kernel_slope: np.ndarray  # (npairs,) dW/dr (reference)
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
 
@@ -98,6 +99,37 @@ class Model:
         out = np.empty(len(self.neighbours.idx))
         for pairs, a, b in self.neighbours.blocks():
             out[pairs] = np.linalg.norm(self.positions[b] - self.positions[a], axis=1)
+        return out
+
+    @property
+    def frames(self) -> np.ndarray:
+        """(n, 3, 3) local frames, rows t1, t2, n (Eq. 13: Q = [t1; t2; n]); formed on demand
+        from the stored t1 and n (t2 = n x t1, as :func:`local_frames` forms it)."""
+        N, t1 = self.normals, self.tangent1
+        return np.stack([t1, np.cross(N, t1), N], axis=1)
+
+    @property
+    def basis_ref(self) -> np.ndarray:
+        """(n, 3, 2) reference covariant basis A_alpha = grad X (recomputed on demand; the set-up
+        derives the stored per-particle arrays from it)."""
+        return reference_gradients(self.positions, self.normals, self.grad_weights,
+                                   self.neighbours)[0]
+
+    @property
+    def normal_grad_ref(self) -> np.ndarray:
+        """(n, 3, 2) gradient of the reference normal D_alpha = grad N (recomputed on demand)."""
+        return reference_gradients(self.positions, self.normals, self.grad_weights,
+                                   self.neighbours)[1]
+
+    @property
+    def pair_kernel_slope(self) -> np.ndarray:
+        """(npairs,) reference kernel slope dW/dr (computed on demand, not stored; the
+        viscosity of the time loop forms it for the approaching pairs)."""
+        out = np.empty(len(self.neighbours.idx))
+        X, h = self.positions, self.h
+        for pairs, a, b in self.neighbours.blocks():
+            r = np.linalg.norm(X[b] - X[a], axis=1)
+            out[pairs] = cubic_spline_derivative_array(r, 0.5 * (h[a] + h[b]))
         return out
 
     @property
@@ -215,6 +247,21 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     return G, eig
 
 
+def reference_gradients(X, N, G, nb: NeighbourList):
+    """(grad X, grad N, sum_b G_ab): A_alpha (n, 3, 2), D_alpha (n, 3, 2) and (n, 2), block by
+    block of pairs (Eq. 4: grad f_a = sum_b (f_b - f_a) G_ab)."""
+    n = len(X)
+    grad_X = np.zeros((n, 3, 2))
+    grad_N = np.zeros((n, 3, 2))
+    gsum = np.zeros((n, 2))
+    for pairs, a, b in nb.blocks():
+        Gp = G[pairs]
+        np.add.at(grad_X, a, (X[b] - X[a])[:, :, None] * Gp[:, None, :])
+        np.add.at(grad_N, a, (N[b] - N[a])[:, :, None] * Gp[:, None, :])
+        np.add.at(gsum, a, Gp)
+    return grad_X, grad_N, gsum
+
+
 def _check_coincident(X, source):
     """Two particles at the same place are an error (duplicate mesh nodes, a slit)."""
     from scipy.spatial import cKDTree
@@ -276,21 +323,10 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     else:
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
-    grad_X = np.zeros((n, 3, 2))
-    grad_N = np.zeros((n, 3, 2))
-    gsum = np.zeros((n, 2))
+    grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
-    dW = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
-        dX = X[b] - X[a]
-        Gp = G[pairs]
-        np.add.at(grad_X, a, dX[:, :, None] * Gp[:, None, :])
-        np.add.at(grad_N, a, (Nrm[b] - Nrm[a])[:, :, None] * Gp[:, None, :])
-        np.add.at(gsum, a, Gp)
-        r = np.linalg.norm(dX, axis=1)
-        hab = 0.5 * (h[a] + h[b])
-        W[pairs] = cubic_spline_array(r, hab)
-        dW[pairs] = cubic_spline_derivative_array(r, hab)
+        W[pairs] = cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
     J = np.einsum("nik,nkj->nij", frames[:, :2, :], grad_X)  # J = [t1 t2]^T [A1 A2]
     if np.any(np.abs(np.linalg.det(J)) < 1e-6):
         p = int(np.argmin(np.abs(np.linalg.det(J))))
@@ -301,8 +337,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     curv = 0.5 * (AD + np.transpose(AD, (0, 2, 1)))
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
-    return Model(X, Nrm, frames, areas, t, material, h, spacing, nb, G, gsum, grad_X, grad_N,
-                 K, metric, curv, shear, basis_inv, W, dW, cells or [], dict(sets or {}))
+    return Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing, nb,
+                 G, gsum, K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}))
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
