@@ -100,3 +100,21 @@ def test_energy_balance_of_a_loaded_plate(steel):
     e = sol.energies
     assert e.external_work > 0 and e.damping_dissipation > 0
     assert e.relative_balance_error < 1e-3
+
+
+def test_serial_and_parallel_kernels_give_identical_steps():
+    """The serial and the parallel compilations of the time loop do the same arithmetic per
+    particle, so a run is bit-identical on one thread and on two."""
+    import numba
+    from sphshell.cases import ColumnCase, euler_column
+    states = []
+    for threads in (1, 2):
+        sv = euler_column(ColumnCase(nx=26, ny=3), threads=threads)
+        saved = numba.get_num_threads()
+        try:
+            sv.step(200)
+        finally:
+            numba.set_num_threads(saved)
+        states.append((sv.state.x.copy(), sv.state.d.copy(), sv.ws.f_cons.copy()))
+    for a, b in zip(*states):
+        assert np.array_equal(a, b)

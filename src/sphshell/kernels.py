@@ -29,11 +29,14 @@ along the current line between particles (momentum conserving, dissipative).
 All per-particle loops are gathers over symmetric neighbour lists (no scatter), so they run in
 parallel (prange) with results independent of the number of threads.
 
-Performance notes. Each per-particle loop is compiled twice from the same code: with
-``parallel=True`` (prange) and as a serial twin (prange runs as range). The entry points pick
-the twin when numba runs on one thread, which saves the start-up of a parallel region (a few
-microseconds each, seven per step, noticeable in small models); the arithmetic of a particle is
-identical in both, so results do not depend on the thread count. Pair and neighbour indices are
+Performance notes. Each per-particle loop exists twice from the same code: with
+``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
+that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`). The
+Python entry points run the serial chain when numba runs on one thread: no parallel region is
+started (a few microseconds each, seven per step, noticeable in small models), and a one-thread
+run compiles serial code only (the parallel chain more than doubled the cold-start compilation
+of the paper's column). The arithmetic of a particle is identical in both, so results do not
+depend on the thread count (tested bit for bit). Pair and neighbour indices are
 converted to unsigned integers before they index an array, so that numba emits no
 negative-index wraparound code in the inner loops. In the hourglass pass the factors 2 and 1/2
 of the force and the energy are applied once per particle instead of once per pair (scaling by
@@ -58,6 +61,7 @@ array); grad_d and the strains are written only when the caller passes arrays wi
 import math
 import types
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -67,24 +71,7 @@ from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contr
 from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
                        transverse_shear_resultant)
 
-try:  # the thread count as parfors read it (numba.get_num_threads() in jit code is not cacheable)
-    from numba.np.ufunc.parallel import _iget_num_threads
-except ImportError:  # pragma: no cover - other numba versions: decide by size alone
-    _iget_num_threads = None
-
-SERIAL_BELOW = 1000  # particles: serial twins below this size if the thread count is unknown
 _U = np.uint64  # unsigned indices: no negative-index wraparound code in the inner loops
-
-
-if _iget_num_threads is not None:
-    @njit(cache=True, inline="always")
-    def _serial(n):
-        """True when numba runs on one thread: use the serial twins (no parallel region)."""
-        return _iget_num_threads() == 1
-else:  # pragma: no cover
-    @njit(cache=True, inline="always")
-    def _serial(n):
-        return n < SERIAL_BELOW
 
 
 def _twins(loop):
@@ -99,6 +86,39 @@ def _twins(loop):
     twin.__module__ = loop.__module__
     twin.__doc__ = loop.__doc__
     return njit(cache=True, parallel=True)(loop), njit(cache=True)(twin)
+
+
+def _variants(func, **calls):
+    """(parallel, serial) compilations of a function that calls per-particle loops or other
+    variant pairs: each copy sees, under the names given, the parallel or the serial member of
+    each pair (a copy of the module namespace with those names rebound), so a serial run
+    compiles serial code only and never pays for the parallel regions (nor their compilation).
+    Each copy has its own name, hence its own cache entry.
+    """
+    out = []
+    for k, suffix in enumerate(("_parallel", "_serial")):
+        namespace = dict(func.__globals__)
+        namespace.update({name: pair[k] for name, pair in calls.items()})
+        copy = types.FunctionType(func.__code__, namespace, func.__name__ + suffix,
+                                  func.__defaults__, func.__closure__)
+        copy.__qualname__ = func.__qualname__ + suffix
+        copy.__module__ = func.__module__
+        copy.__doc__ = func.__doc__
+        out.append(njit(cache=True)(copy))
+    return tuple(out)
+
+
+def _by_threads(pair, name, doc):
+    """Python entry point that runs the serial member of a variant pair on one numba thread."""
+    parallel, serial = pair
+
+    def entry(*args):
+        return (serial if numba.get_num_threads() == 1 else parallel)(*args)
+
+    entry.__name__ = entry.__qualname__ = name
+    entry.__doc__ = doc
+    entry.parallel, entry.serial = parallel, serial
+    return entry
 
 
 # --------------------------------------------------------------------------------------------
@@ -212,19 +232,20 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
 _strains_parallel, _strains_serial = _twins(_strains_loop)
 
 
-@njit(cache=True)
-def strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
-                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+def _strains_and_resultants_py(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
+                               E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
 
     grad_d (n, 3, 2) and strain (n, 8) are outputs only (for the tangent and the user): passed
     with no rows, they are not written (the explicit time loop does not keep them)."""
-    if _serial(x.shape[0]):
-        _strains_serial(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
-                        nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    else:
-        _strains_parallel(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
-                          nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
+    _strains_pass(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
+                  nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
+
+
+_strains_and_resultants = _variants(_strains_and_resultants_py,
+                                     _strains_pass=(_strains_parallel, _strains_serial))
+strains_and_resultants = _by_threads(_strains_and_resultants, "strains_and_resultants",
+                                     _strains_and_resultants_py.__doc__)
 
 
 @njit(cache=True, inline="always")
@@ -350,21 +371,22 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E
 _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 
 
-@njit(cache=True)
-def hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
+def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
+                                rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
     The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
     viscosity are formed pair by pair from the reference positions, the smoothing lengths and
     the stored kernel values wk (one division per pair, none per approaching pair beyond the
     viscosity's own), not read from per-pair arrays."""
-    if _serial(x.shape[0]):
-        _hourglass_serial(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
-                          mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
-    else:
-        _hourglass_parallel(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    _hourglass_pass(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
+                    mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+
+
+_hourglass_and_viscosity = _variants(_hourglass_and_viscosity_py,
+                                     _hourglass_pass=(_hourglass_parallel, _hourglass_serial))
+hourglass_and_viscosity = _by_threads(_hourglass_and_viscosity, "hourglass_and_viscosity",
+                                      _hourglass_and_viscosity_py.__doc__)
 
 
 def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
@@ -399,14 +421,14 @@ def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
 _gather_parallel, _gather_serial = _twins(_gather_loop)
 
 
-@njit(cache=True)
-def gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+def _gather_forces_py(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
     """Pass 3: f_b = -dPi/dx_b (Eq. 21), added to the hourglass force that pass 2 left in f_cons,
     and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
-    if _serial(d.shape[0]):
-        _gather_serial(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
-    else:
-        _gather_parallel(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
+    _gather_pass(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
+
+
+_gather_forces = _variants(_gather_forces_py, _gather_pass=(_gather_parallel, _gather_serial))
+gather_forces = _by_threads(_gather_forces, "gather_forces", _gather_forces_py.__doc__)
 
 
 # --------------------------------------------------------------------------------------------
@@ -506,17 +528,23 @@ def amplitude(kind, ptr, tt, vv, i, t):
     return vv[j] + (vv[j + 1] - vv[j]) * s
 
 
-@njit(cache=True)
-def internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                    basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                    grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
-                    f_cons, tau):
+def _internal_forces_py(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
+                        grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+                        f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
     hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
                             rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
+
+
+_internal_forces = _variants(_internal_forces_py,
+                              strains_and_resultants=_strains_and_resultants,
+                              hourglass_and_viscosity=_hourglass_and_viscosity,
+                              gather_forces=_gather_forces)
+internal_forces = _by_threads(_internal_forces, "internal_forces", _internal_forces_py.__doc__)
 
 
 # --------------------------------------------------------------------------------------------
@@ -539,17 +567,16 @@ def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega
 _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
 
 
-@njit(cache=True)
-def _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
-                          v_new, omega_new):
+def _integrate_velocities_py(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
+                             v_new, omega_new):
     """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
     internal and damping forces (the loads are added by :func:`advance`, load by load)."""
-    if _serial(v.shape[0]):
-        _integrate_serial(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
-                          v_new, omega_new)
-    else:
-        _integrate_parallel(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
-                            v_new, omega_new)
+    _integrate_pass(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
+                    v_new, omega_new)
+
+
+_integrate_velocities = _variants(_integrate_velocities_py,
+                                  _integrate_pass=(_integrate_parallel, _integrate_serial))
 
 
 @njit(cache=True)
@@ -585,17 +612,17 @@ def _update_loop(dt, N0, x, v_new, omega_new, R, d):
 _update_parallel, _update_serial = _twins(_update_loop)
 
 
-@njit(cache=True)
-def _update_configuration(dt, N0, x, v_new, omega_new, R, d):
+def _update_configuration_py(dt, N0, x, v_new, omega_new, R, d):
     """x_{n+1} = x_n + dt v_{n+1/2};  R_{n+1} = exp(dt omega) R_n;  d = R N0 (Eqs. 24-25).
 
     The angular velocity is the axis of its own increment, so the transport W(dtheta) of
     Eq. (24) leaves it unchanged: W(theta) theta = theta.
     """
-    if _serial(x.shape[0]):
-        _update_serial(dt, N0, x, v_new, omega_new, R, d)
-    else:
-        _update_parallel(dt, N0, x, v_new, omega_new, R, d)
+    _update_pass(dt, N0, x, v_new, omega_new, R, d)
+
+
+_update_configuration = _variants(_update_configuration_py,
+                                  _update_pass=(_update_parallel, _update_serial))
 
 
 def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work):
@@ -653,8 +680,7 @@ _filter_average_parallel, _filter_average_serial = _twins(_filter_average_loop)
 _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 
 
-@njit(cache=True)
-def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
+def _normal_filter_py(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
     """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
     in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
     particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
@@ -665,12 +691,13 @@ def _normal_filter(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered,
     The filter is a rotation of the director; the work it does against the internal moments
     (energy it removes) is returned per particle in ``work``.
     """
-    if _serial(d.shape[0]):
-        _filter_average_serial(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
-        _filter_rotate_serial(rot_free, N0, R, d, d_filtered, tau, work)
-    else:
-        _filter_average_parallel(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
-        _filter_rotate_parallel(rot_free, N0, R, d, d_filtered, tau, work)
+    _filter_average_pass(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
+    _filter_rotate_pass(rot_free, N0, R, d, d_filtered, tau, work)
+
+
+_normal_filter = _variants(
+    _normal_filter_py, _filter_average_pass=(_filter_average_parallel, _filter_average_serial),
+    _filter_rotate_pass=(_filter_rotate_parallel, _filter_rotate_serial))
 
 
 @njit(cache=True)
@@ -751,16 +778,15 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
                np.empty((3, 3)))
 
 
-@njit(cache=True)
-def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-            basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
-            mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
-            x, v, R, d, omega,
-            trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
-            rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
-            amp_v,
-            grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
-            v_new, omega_new, work, reac_f, reac_m, acc):
+def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
+                mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
+                x, v, R, d, omega,
+                trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
+                rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
+                amp_v,
+                grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
+                v_new, omega_new, work, reac_f, reac_m, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
@@ -832,3 +858,9 @@ def advance(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_re
                         grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau)
     return t
+
+
+_advance = _variants(_advance_py, internal_forces=_internal_forces,
+                     _integrate_velocities=_integrate_velocities,
+                     _update_configuration=_update_configuration, _normal_filter=_normal_filter)
+advance = _by_threads(_advance, "advance", _advance_py.__doc__)
