@@ -207,20 +207,28 @@ class Mechanics:
                 self.hourglass, self.viscosity, self.sound_speed)
 
 
-def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None) -> Workspace:
+def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
+                    threads: int | None = None) -> Workspace:
     """Internal forces and moments of a configuration (x, d); callable on its own.
 
     Returns the workspace: f_cons = -dPi/dx (elastic + hourglass), f_visc (viscous, needs v),
     tau (moments), energy (strain energy per particle), e_hg, resultants, strains.
+    threads: numba threads (default :func:`default_threads`: one for small models, so that a
+    small run compiles and runs the serial kernels only); the previous setting is restored.
     """
     n = mech.model.n
     ws = ws or Workspace.allocate(n)
     v = np.zeros((n, 3)) if v is None else v
     a = mech.force_args()
-    kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                            np.ascontiguousarray(d, float), mech.model.positions, *a, ws.grad_x,
-                            ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants, ws.strains, ws.energy,
-                            ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+    saved = numba.get_num_threads()
+    numba.set_num_threads(int(threads or default_threads(n)))
+    try:
+        kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
+                                np.ascontiguousarray(d, float), mech.model.positions, *a,
+                                ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
+                                ws.strains, ws.energy, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+    finally:
+        numba.set_num_threads(saved)
     return ws
 
 
@@ -387,7 +395,8 @@ class ExplicitSolver:
         self.ws = Workspace.allocate(model.n, outputs=False)
         self.step_count = 0
         self.threads = settings.threads or default_threads(model.n)
-        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
+                        threads=self.threads)
         release_freed_memory()
 
     def step(self, nsteps: int):
@@ -414,7 +423,8 @@ class ExplicitSolver:
 
     def refresh_forces(self):
         """Recompute the forces of the current state (after a restore)."""
-        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws)
+        internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
+                        threads=self.threads)
 
     def snapshot(self) -> dict:
         """A copy of everything the time loop carries from one step to the next."""
