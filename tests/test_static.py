@@ -117,3 +117,43 @@ def test_limit_load_interpolates_sparse_static_samples():
     fine = limit_load(D, P, interpolate=True)
     assert fine["value"] == pytest.approx(100.0) and fine["displacement"] == pytest.approx(27.0)
     assert fine["index"] == plain["index"]
+
+
+def test_limit_load_interpolation_rejects_a_kinked_unevenly_sampled_peak():
+    from sphshell.results import limit_load
+    D = np.array([0.0, 10.0, 20.0, 21.0])
+    P = np.array([0.0, 50.0, 100.0, 60.0])  # a parabola through the last three overshoots to 179
+    r = limit_load(D, P, interpolate=True)
+    assert r["value"] == 100.0 and r["displacement"] == 20.0
+
+
+def test_full_and_modified_newton_follow_the_same_path(tmp_path, monkeypatch):
+    """Both iterations converge to the same equilibrium states (tolerance 1e-6 on the force);
+    the modified one factorises the tangent less often."""
+    import sphshell.static as static
+    from sphshell.static import StaticSettings, StaticSolver
+    count = {"n": 0}
+    real = static.factorize
+
+    def counting(K):
+        count["n"] += 1
+        return real(K)
+
+    monkeypatch.setattr(static, "factorize", counting)
+    path = _variant(tmp_path, COLUMN, "column_newton", 'analysis = "static"')
+    try:
+        built = build_case(load_case(path), path)
+    finally:
+        path.unlink()
+    x1 = built.sets["loaded_end"]
+    ends, lus = {}, {}
+    for mode in ("full", "modified"):
+        count["n"] = 0
+        sv = StaticSolver(built.model, built.conditions,
+                          StaticSettings(newton=mode, lpf_max=0.05, initial_increment=0.002))
+        res = sv.run()
+        assert res.converged and sv.lpf == pytest.approx(0.05)
+        ends[mode] = float(np.sum(sv.ws.reaction_force[x1, 0]))
+        lus[mode] = count["n"] / len(res.lpf)
+    assert ends["modified"] == pytest.approx(ends["full"], rel=1e-5)
+    assert lus["modified"] < 0.5 * lus["full"]  # factorisations per increment

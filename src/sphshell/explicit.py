@@ -153,7 +153,7 @@ def default_threads(n: int) -> int:
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
     """(npairs,) k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel.
 
-    The time loop forms it pair by pair (:func:`sphshell.kernels.hourglass_stiffness`); this
+    The time loop forms it pair by pair (in :func:`sphshell.kernels.hourglass_and_viscosity`); this
     array, the same numbers, is computed on demand for the tangent.
     """
     nb = model.neighbours
@@ -264,7 +264,8 @@ def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> fl
     return max(1.0, om_r2 / (2 * c_m / s) ** 2)
 
 
-def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0) -> float:
+def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0,
+                  threads: int | None = None) -> float:
     """omega_max of the linearised model at the reference state, by power iteration on
     M^-1/2 K M^-1/2 with K v from central differences of the internal force (free body)."""
     m = mech.model
@@ -285,7 +286,7 @@ def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0) -> float
         for sgn in (1.0, -1.0):
             x = m.positions + sgn * eps * u
             d = np.array([kernels.rodrigues(*(sgn * eps * th[i])) @ m.normals[i] for i in range(n)])
-            internal_forces(mech, x, d, ws=ws)
+            internal_forces(mech, x, d, ws=ws, threads=threads)
             out.append(np.hstack([ws.f_cons.copy(), ws.tau.copy()]))
         Kz = -(out[0] - out[1]) / (2 * eps)
         Kz[:, :3] /= sm
@@ -309,7 +310,7 @@ def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics
     dt_m, dt_s, dt_r = s / c_m, s / c_s, 2.0 / om_r
     dt_p = math.inf
     if power_iteration and mech is not None:
-        dt_p = 2.0 / max_frequency(mech)
+        dt_p = 2.0 / max_frequency(mech, threads=settings.threads)
     dt = settings.safety_factor * min(dt_m, dt_s, dt_r, dt_p)
     return TimeStep(dt_m, dt_s, dt_r, dt_p, s_I, settings.safety_factor, dt)
 

@@ -173,7 +173,8 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
     largest load of the whole history, so early dynamic wiggles are not taken for a limit.
     With ``interpolate`` (sparse histories: the converged increments of a static path) the
     maximum is the vertex of the parabola P(D) through the largest sample and its two
-    neighbours, when that parabola is concave and its vertex lies between the neighbours.
+    neighbours, when the three are evenly enough spaced (ratio <= 3), the parabola is concave and
+    its vertex lies between the neighbours, less than half the smaller drop above the sample.
     """
     P = np.asarray(load, float)
     D = np.asarray(displacement, float)
@@ -187,12 +188,17 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
     value, at = float(P[i]), float(D[i])
     if interpolate and 0 < i < len(P) - 1:
         d3, p3 = D[i - 1:i + 2], P[i - 1:i + 2]
-        if np.all(np.diff(d3) > 0) or np.all(np.diff(d3) < 0):
+        steps = np.abs(np.diff(d3))
+        monotone = np.all(np.diff(d3) > 0) or np.all(np.diff(d3) < 0)
+        if monotone and max(steps) <= 3.0 * min(steps):  # evenly enough spaced samples
             c2, c1, _ = np.polyfit(d3 - d3[1], p3, 2)
             if c2 < 0:
                 dv = -c1 / (2.0 * c2)
-                if min(d3 - d3[1]) <= dv <= max(d3 - d3[1]):
-                    value = max(value, float(np.polyval([c2, c1, p3[1]], dv)))
+                peak = float(np.polyval([c2, c1, p3[1]], dv))
+                # a smooth maximum lies less than half the smaller drop above the largest sample
+                bound = p3[1] + 0.5 * min(p3[1] - p3[0], p3[1] - p3[2])
+                if min(d3 - d3[1]) <= dv <= max(d3 - d3[1]) and peak <= bound:
+                    value = max(value, peak)
                     at = float(d3[1] + dv)
     return {"value": value, "displacement": at, "index": i}
 

@@ -306,7 +306,7 @@ class StaticSolver:
         try:
             lu = self._factor()
         except RuntimeError:
-            return 0.0, None  # singular tangent: exactly at a critical point
+            return float("nan"), None  # singular tangent: no eigenvalue estimate
         OPinv = spla.LinearOperator(Kff.shape, matvec=lu.solve, dtype=float)
         try:
             vals, vecs = spla.eigsh(Kff, k=1, sigma=0.0, which="LM", OPinv=OPinv)
@@ -390,7 +390,10 @@ class StaticSolver:
         """
         s = self.settings
         modified = s.newton == "modified"
-        lu = self._factor()
+        try:
+            lu = self._factor()
+        except RuntimeError:  # singular tangent (exactly at a critical point): cut back
+            return False, 0, prev
         q = self._load_vector()
         du_t = lu.solve(q)
         fixed_lpf = s.method == "newton"
@@ -412,7 +415,7 @@ class StaticSolver:
         w = self.weight[self.free]
         P = self.constrained & (self.u_hat != 0.0)
         up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
-        factorisations = 1
+        factorisations = 1 if modified else 0  # full Newton: one per correction
         max_total = s.max_iterations * (5 if modified else 1)
         g_prev = math.inf
         refactor = not modified
@@ -424,7 +427,8 @@ class StaticSolver:
             if modified and it > 1 and gnorm > s.refactor_ratio * g_prev:
                 refactor = True
             g_prev = gnorm
-            if refactor and it > 1:
+            fresh = False
+            if refactor and (it > 1 or not modified):
                 if factorisations >= s.max_iterations:
                     return False, it, prev
                 if not self.tangent_current:
@@ -434,6 +438,7 @@ class StaticSolver:
                 except RuntimeError:
                     return False, it, prev
                 factorisations += 1
+                fresh = True
                 if not fixed_lpf:
                     du_t = lu.solve(self._load_vector())
                 refactor = not modified
@@ -446,7 +451,7 @@ class StaticSolver:
                 c = float(np.sum(w * (Du + du_g) ** 2)) + Dl * Dl * up - ds * ds
                 disc = b * b - 4 * a * c
                 if disc < 0:
-                    if modified and factorisations < s.max_iterations:
+                    if modified and not fresh and factorisations < s.max_iterations:
                         refactor = True  # the stale tangent misses the arc: form a new one
                         continue
                     return False, it, prev

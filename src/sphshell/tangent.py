@@ -559,7 +559,7 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now):
     x = np.ascontiguousarray(x, float)
     d = np.ascontiguousarray(d, float)
     axes = _as_axes(m, d, frames_now)
-    ws = internal_forces(mech, x, d)
+    ws = internal_forces(mech, x, d, threads=numba.get_num_threads())
     f = _forces_from_ws(ws, axes)
     H = np.empty((n, 15, 15))
     _local_hessians(ws.grad_x, ws.grad_d, d, m.to_local, ws.strains, m.thickness, m.areas,
