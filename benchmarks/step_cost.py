@@ -119,30 +119,32 @@ def reset_peak_resident() -> bool:
         return False
 
 
-def peak_resident_bytes() -> int:
-    """Peak resident set size of this process since start or since reset_peak_resident
-    (VmHWM of /proc/self/status; else getrusage: kB on Linux, bytes on macOS)."""
+def _proc_bytes(path: str, key: str):
+    """The value of a 'key: N kB' line of a /proc file, in bytes (None if unavailable)."""
     try:
-        with open("/proc/self/status") as fh:
+        with open(path) as fh:
             for line in fh:
-                if line.startswith("VmHWM:"):
+                if line.startswith(key + ":"):
                     return 1024 * int(line.split()[1])
     except OSError:
         pass
+    return None
+
+
+def peak_resident_bytes() -> int:
+    """Peak resident set size of this process since start or since reset_peak_resident
+    (VmHWM of /proc/self/status; else getrusage: kB on Linux, bytes on macOS)."""
+    peak = _proc_bytes("/proc/self/status", "VmHWM")
+    if peak is not None:
+        return peak
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return int(peak) if sys.platform == "darwin" else int(peak) * 1024
 
 
 def available_bytes() -> float:
     """Memory available to a new process (MemAvailable of /proc/meminfo), inf if unknown."""
-    try:
-        with open("/proc/meminfo") as fh:
-            for line in fh:
-                if line.startswith("MemAvailable:"):
-                    return 1024.0 * float(line.split()[1])
-    except OSError:
-        pass
-    return math.inf
+    avail = _proc_bytes("/proc/meminfo", "MemAvailable")
+    return math.inf if avail is None else float(avail)
 
 
 def peak_memory_child(n: int, thread_counts) -> dict:
