@@ -157,3 +157,35 @@ def test_full_and_modified_newton_follow_the_same_path(tmp_path, monkeypatch):
         lus[mode] = count["n"] / len(res.lpf)
     assert ends["modified"] == pytest.approx(ends["full"], rel=1e-5)
     assert lus["modified"] < 0.5 * lus["full"]  # factorisations per increment
+
+
+def test_perfect_column_switches_onto_the_buckled_branch(tmp_path):
+    """Without imperfection the arc length passes the bifurcation on the straight path; the
+    lowest tangent eigenvalue changes sign, its mode (mode 1, not the nearer-to-zero mode 2) is
+    injected, and the path goes on along the buckled branch at about the buckling load
+    (linear buckling of this model: 21 311 N)."""
+    import tomllib
+    from sphshell.case import validate_case
+    from sphshell.static import StaticSettings, StaticSolver
+    data = tomllib.loads(COLUMN.read_text())
+    data.pop("imperfections")
+    data["analysis"] = "static"
+    built = build_case(validate_case(data, tmp_path / "c.toml"), tmp_path / "c.toml")
+    x1, mid = built.sets["loaded_end"], built.sets["midspan"]
+    rows = []
+
+    def monitor(sv):
+        rows.append((-float(np.sum(sv.ws.reaction_force[x1, 0])),
+                     float(np.mean(sv.state.x[mid, 2] - sv.model.positions[mid, 2]))))
+
+    sv = StaticSolver(built.model, built.conditions,
+                      StaticSettings(lpf_max=0.05, initial_increment=0.002))
+    res = sv.run(monitor)
+    kinds = [c.kind for c in res.critical_points]
+    assert res.converged and kinds == ["bifurcation"]
+    P, w = np.array(rows).T
+    P_c = res.critical_points[0].lpf * P[1] / res.lpf[0]  # the straight path is linear in lambda
+    assert P_c == pytest.approx(21311.0, rel=0.01)
+    branch = np.abs(w) > 1.0
+    assert branch.sum() >= 5 and np.abs(w[-1]) > 10.0  # the column bows out
+    assert np.all(np.abs(P[branch] / 21311.0 - 1) < 0.03)  # at about the buckling load

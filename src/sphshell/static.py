@@ -297,8 +297,10 @@ class StaticSolver:
         return q
 
     def lowest_eigenvalue(self):
-        """The eigenvalue of K_FF nearest zero and its mode (shift-invert about 0, with the
-        factors of K_FF that the next increment reuses)."""
+        """The algebraically lowest of the three eigenvalues of K_FF nearest zero, and its mode
+        (shift-invert about 0, with the factors of K_FF that the next increment reuses). Just past
+        a bifurcation the critical eigenvalue is negative while the next one may be closer to
+        zero: the lowest, not the nearest, is the one whose mode starts the secondary branch."""
         Kff = self._Kff()
         n = Kff.shape[0]
         if n < 3:
@@ -309,10 +311,11 @@ class StaticSolver:
             return float("nan"), None  # singular tangent: no eigenvalue estimate
         OPinv = spla.LinearOperator(Kff.shape, matvec=lu.solve, dtype=float)
         try:
-            vals, vecs = spla.eigsh(Kff, k=1, sigma=0.0, which="LM", OPinv=OPinv)
+            vals, vecs = spla.eigsh(Kff, k=min(3, n - 2), sigma=0.0, which="LM", OPinv=OPinv)
         except (RuntimeError, spla.ArpackNoConvergence):
             return float("nan"), None
-        return float(vals[0]), vecs[:, 0]
+        i = int(np.argmin(vals))
+        return float(vals[i]), vecs[:, i]
 
     def _norm2(self, du_free, dlpf):
         w = self.weight[self.free]
@@ -335,7 +338,7 @@ class StaticSolver:
         prev = (s.initial_increment * du_t, s.initial_increment)
         eig_prev, _ = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
         lpf_hist = [0.0]
-        switched = False
+        switched = just_switched = False
         for inc in range(1, s.max_increments + 1):
             snap = self.snapshot()
             ok, iters, step = self._increment(ds, prev)
@@ -354,19 +357,24 @@ class StaticSolver:
             res.iterations.append(iters)
             eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
             res.lowest_eigenvalue.append(eig)
-            if len(lpf_hist) >= 2 and lpf_hist[-1] > lpf_hist[-2] and self.lpf < lpf_hist[-1]:
+            if (len(lpf_hist) >= 2 and lpf_hist[-1] > lpf_hist[-2] and self.lpf < lpf_hist[-1]
+                    and not just_switched):  # (a switch drops lambda to the branch: no limit)
                 res.critical_points.append(CriticalPoint("limit", lpf_hist[-1], inc - 1))
-            if np.sign(eig) != np.sign(eig_prev) and eig_prev > 0 and self.lpf > lpf_hist[-1]:
-                # eigenvalue crosses zero while the load still rises: bifurcation
-                lam_c = lpf_hist[-1] + (self.lpf - lpf_hist[-1]) * eig_prev / (eig_prev - eig)
-                res.critical_points.append(CriticalPoint("bifurcation", lam_c, inc, eig_prev, eig))
-                if s.branch_switch and not switched and mode is not None:
-                    self._switch_branch(mode, ds)
-                    switched = True
+            just_switched = False
+            eig_before = eig_prev
             eig_prev = eig
             lpf_hist.append(self.lpf)
             if monitor is not None:
-                monitor(self)
+                monitor(self)  # converged states only: before any branch switch
+            if (np.sign(eig) != np.sign(eig_before) and eig_before > 0
+                    and self.lpf > lpf_hist[-2]):
+                # eigenvalue crosses zero while the load still rises: bifurcation
+                lam_c = lpf_hist[-2] + (self.lpf - lpf_hist[-2]) * eig_before / (eig_before - eig)
+                res.critical_points.append(CriticalPoint("bifurcation", lam_c, inc, eig_before,
+                                                         eig))
+                if s.branch_switch and not switched and mode is not None:
+                    prev = (self._switch_branch(mode, ds), 0.0)  # go on along the mode
+                    switched = just_switched = True
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
                 break
             target = s.target_iterations * (3 if s.newton == "modified" else 1)
@@ -378,6 +386,7 @@ class StaticSolver:
         w = self.weight[self.free]
         scale = ds / math.sqrt(float(np.sum(w * mode ** 2)))
         self._apply(scale * mode, 0.0)
+        return scale * mode
 
     def _increment(self, ds, prev):
         """One converged increment of arc length ds (or of lambda for Newton control).
