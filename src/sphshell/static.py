@@ -26,7 +26,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-import numba
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
@@ -179,9 +178,11 @@ class StaticSolver:
         self.tangent_current = False
         if settings.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full', got {settings.newton!r}")
+        self.prescribed = self.constrained & (self.u_hat != 0.0)  # driven by lambda
+        P = self.prescribed  # |u_hat_P|^2 in the weighted norm of the arc length
+        self.prescribed_norm2 = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
         self._refresh()
-        self._blocks = SubmatrixMaps(self.K, self.free,
-                                     self.constrained & (self.u_hat != 0.0))
+        self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
         check_supported(self._Kff(), self.free, n)
 
     # ------------------------------------------------------------------ state
@@ -217,21 +218,15 @@ class StaticSolver:
         False: modified Newton iterations keep the factorised tangent of an earlier state)."""
         st = self.state
         self._axes = self.axes()
-        saved = numba.get_num_threads()
-        numba.set_num_threads(self.threads)
-        try:
-            internal_forces(self.mech, st.x, st.d, None, self.ws)
-        finally:
-            numba.set_num_threads(saved)
-        if tangent:
+        if tangent:  # the tangent pass also fills self.ws with the internal forces
             self.K, self.f_int, _ = tangent_and_forces(self.mech, st.x, st.d,
                                                        frames_now=self._axes,
-                                                       threads=self.threads)
+                                                       threads=self.threads, ws=self.ws)
             self._lu = None  # the factorisation belongs to the previous tangent
-            self.tangent_current = True
         else:
+            internal_forces(self.mech, st.x, st.d, None, self.ws, threads=self.threads)
             self.f_int = generalized_forces_of(self.ws, self._axes)
-            self.tangent_current = False
+        self.tangent_current = tangent
         total = self.f_int + self.lpf * self.f_hat
         r = np.where(self.constrained, -total, 0.0).reshape(-1, 5)
         self.ws.reaction_force[:] = r[:, :3]
@@ -279,8 +274,6 @@ class StaticSolver:
 
     # ------------------------------------------------------------------ linear algebra
     def _Kff(self):
-        if not hasattr(self, "_blocks"):  # during construction
-            return self.K[self.free][:, self.free].tocsc()
         return self._blocks.free_free(self.K)
 
     def _factor(self):
@@ -289,9 +282,9 @@ class StaticSolver:
             self._lu = factorize(self._Kff())
         return self._lu
 
-    def _load_vector(self, K=None):
+    def _load_vector(self):
         q = self.f_hat[self.free].copy()
-        P = self.constrained & (self.u_hat != 0.0)
+        P = self.prescribed
         if np.any(P):
             q -= self._blocks.free_prescribed(self.K) @ self.u_hat[P]
         return q
@@ -319,9 +312,7 @@ class StaticSolver:
 
     def _norm2(self, du_free, dlpf):
         w = self.weight[self.free]
-        P = self.constrained & (self.u_hat != 0.0)
-        up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
-        return float(np.sum(w * du_free ** 2)) + dlpf * dlpf * up
+        return float(np.sum(w * du_free ** 2)) + dlpf * dlpf * self.prescribed_norm2
 
     # ------------------------------------------------------------------ path following
     def run(self, monitor=None) -> StaticResult:
@@ -422,8 +413,7 @@ class StaticSolver:
         Dl = dl
         scale_f = max(float(np.max(np.abs(self.f_int))), float(np.max(np.abs(self.f_hat))), 1e-30)
         w = self.weight[self.free]
-        P = self.constrained & (self.u_hat != 0.0)
-        up = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
+        up = self.prescribed_norm2
         factorisations = 1 if modified else 0  # full Newton: one per correction
         max_total = s.max_iterations * (5 if modified else 1)
         g_prev = math.inf

@@ -537,21 +537,23 @@ def _nchunk(n):
 # --------------------------------------------------------------------------------------------
 # public
 # --------------------------------------------------------------------------------------------
-def tangent_and_forces(mech: Mechanics, x, d, frames_now=None, threads: int | None = None):
+def tangent_and_forces(mech: Mechanics, x, d, frames_now=None, threads: int | None = None,
+                       ws: Workspace | None = None):
     """(K, f, axes): the tangent (csr, 5n x 5n), -dPi/dq (5n,) and the rotation axes used.
 
     threads: numba threads for the compiled passes (default: explicit.default_threads(n), one
-    thread for small models); the previous setting is restored on return.
+    thread for small models); the previous setting is restored on return. ws: a workspace (with
+    outputs) that receives the internal forces of the state; a new one by default.
     """
     saved = numba.get_num_threads()
     numba.set_num_threads(int(threads or default_threads(mech.model.n)))
     try:
-        return _tangent_and_forces(mech, x, d, frames_now)
+        return _tangent_and_forces(mech, x, d, frames_now, ws)
     finally:
         numba.set_num_threads(saved)
 
 
-def _tangent_and_forces(mech: Mechanics, x, d, frames_now):
+def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     m = mech.model
     nb = m.neighbours
     n = m.n
@@ -559,7 +561,7 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now):
     x = np.ascontiguousarray(x, float)
     d = np.ascontiguousarray(d, float)
     axes = _as_axes(m, d, frames_now)
-    ws = internal_forces(mech, x, d, threads=numba.get_num_threads())
+    ws = internal_forces(mech, x, d, ws=ws, threads=numba.get_num_threads())
     f = _forces_from_ws(ws, axes)
     H = np.empty((n, 15, 15))
     _local_hessians(ws.grad_x, ws.grad_d, d, m.to_local, ws.strains, m.thickness, m.areas,
