@@ -230,6 +230,7 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
 
 
 _strains_parallel, _strains_serial = _twins(_strains_loop)
+_strains_pass = _strains_serial  # the loop a pass calls; rebound per chain by _variants
 
 
 def _strains_and_resultants_py(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
@@ -369,6 +370,7 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E
 
 
 _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
+_hourglass_pass = _hourglass_serial  # the loop a pass calls; rebound per chain by _variants
 
 
 def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
@@ -419,6 +421,7 @@ def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
 
 
 _gather_parallel, _gather_serial = _twins(_gather_loop)
+_gather_pass = _gather_serial  # the loop a pass calls; rebound per chain by _variants
 
 
 def _gather_forces_py(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
@@ -565,6 +568,7 @@ def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega
 
 
 _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
+_integrate_pass = _integrate_serial  # the loop a pass calls; rebound per chain by _variants
 
 
 def _integrate_velocities_py(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
@@ -610,6 +614,7 @@ def _update_loop(dt, N0, x, v_new, omega_new, R, d):
 
 
 _update_parallel, _update_serial = _twins(_update_loop)
+_update_pass = _update_serial  # the loop a pass calls; rebound per chain by _variants
 
 
 def _update_configuration_py(dt, N0, x, v_new, omega_new, R, d):
@@ -678,6 +683,8 @@ def _filter_rotate_loop(rot_free, N0, R, d, d_filtered, tau, work):
 
 _filter_average_parallel, _filter_average_serial = _twins(_filter_average_loop)
 _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
+_filter_average_pass = _filter_average_serial  # rebound per chain by _variants
+_filter_rotate_pass = _filter_rotate_serial
 
 
 def _normal_filter_py(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
