@@ -54,6 +54,9 @@ import tempfile
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, also when imported
+from sphshell_runs import run_with_summary  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 SPHSHELL_CASE = ROOT / "examples" / "euler_column.toml"
 
@@ -280,17 +283,7 @@ def choose_mesh(tolerance: float, candidates=CANDIDATES, threads: int = 1):
 
 def sphshell_run(case: Path = SPHSHELL_CASE) -> dict:
     """sphshell end to end in a fresh process (as benchmarks/paper_cases.py times it)."""
-    env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT / "src"), env.get("PYTHONPATH"))
-                                        if p)
-    with tempfile.TemporaryDirectory() as out:
-        t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "sphshell.cli", "run", str(case), "--out", out,
-                            "--quiet"], capture_output=True, text=True, env=env)
-        wall = time.perf_counter() - t0
-        if r.returncode != 0:
-            raise SystemExit(f"{case} failed:\n{r.stderr}")
-        summary = json.loads((Path(out) / "summary.json").read_text())
+    wall, summary = run_with_summary(case)
     crit = summary.get("critical_load") or {}
     err = crit.get("error") if crit.get("value") is not None else None  # else a message
     return {"wall_s": wall, "solver_s": summary.get("wall_time_s"),

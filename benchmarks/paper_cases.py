@@ -11,16 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import shutil
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, also when imported
 from calculix_column import calculix_row, format_row  # noqa: E402
+from sphshell_runs import run_with_summary  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -55,17 +52,6 @@ def static_variant(case: Path, directory: Path) -> Path:
     out = directory / (case.stem + "_static.toml")
     out.write_text("\n".join(lines) + "\n")
     return out
-
-
-def run_with_summary(case: Path):
-    with tempfile.TemporaryDirectory() as out:
-        t0 = time.perf_counter()
-        r = subprocess.run([sys.executable, "-m", "sphshell.cli", "run", str(case), "--out", out,
-                            "--quiet"], capture_output=True, text=True, env=dict(os.environ))
-        wall = time.perf_counter() - t0
-        if r.returncode != 0:
-            raise SystemExit(f"{case} failed:\n{r.stderr}")
-        return wall, json.loads((Path(out) / "summary.json").read_text())
 
 
 def arch_ladder(sizes=ARCH_LADDER):
