@@ -78,7 +78,7 @@ def build(n: int, threads: int) -> ExplicitSolver:
     conditions = [Support(g.sets["x0"], ("clamped",)),
                   Force(g.sets["x1"], (0.0, 0.0, load), ramp(1e-4), distributed=True)]
     settings = ExplicitSettings(duration=1.0, threads=threads)
-    solver = ExplicitSolver(model, conditions, settings, power_iteration=False)
+    solver = ExplicitSolver(model, conditions, settings, global_estimate=False)
     # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test

@@ -31,8 +31,8 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
     ts = solver.time_step
     if not quiet:
         print(f"{case.nx} x {case.ny} particles, dt = {ts.dt:.3e} s (safety {ts.safety_factor}, "
-              f"limits: membrane {ts.membrane:.3e}, shear {ts.shear:.3e}, rotation "
-              f"{ts.rotation:.3e}, power iteration {ts.power_iteration:.3e}), "
+              f"{ts.estimate} estimate; limits: membrane {ts.membrane:.3e}, shear "
+              f"{ts.shear:.3e}, rotation {ts.rotation:.3e}, global {ts.global_estimate:.3e}), "
               f"{solver.nsteps} steps, {solver.threads} thread(s)")
     wall = solver.run(monitor)
     total = time.perf_counter() - t0

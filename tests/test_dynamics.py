@@ -62,15 +62,42 @@ def test_checkerboard_perturbation_does_not_grow(steel):
     assert total <= 1.02 * stored0
 
 
-def test_wave_speed_time_step_is_within_the_stability_limit(plate_model):
+def _exact_max_frequency(mech):
+    """omega_max from the dense eigenvalues of the exact tangent with the lumped masses."""
+    from sphshell.tangent import tangent_stiffness
+
+    m = mech.model
+    K = tangent_stiffness(mech, m.positions.copy(), m.normals.copy()).toarray()
+    w = np.column_stack([np.repeat(mech.mass[:, None], 3, 1),
+                         np.repeat(mech.inertia[:, None], 2, 1)]).ravel() ** -0.5
+    return np.sqrt(np.linalg.eigvalsh(0.5 * (K + K.T) * w[:, None] * w[None, :])[-1])
+
+
+def test_global_time_step_is_the_stability_limit_of_the_discrete_model(plate_model):
     s = ExplicitSettings(duration=1e-3)
     sol = ExplicitSolver(plate_model, [], s)
     ts = sol.time_step
-    wave = min(ts.membrane, ts.shear, ts.rotation)
-    assert ts.power_iteration > 0
-    # the wave-speed estimate is conservative with respect to 2/omega_max
-    assert wave <= ts.power_iteration
-    assert sol.dt == pytest.approx(s.safety_factor * min(wave, ts.power_iteration))
+    # Lanczos on the force differences finds the largest eigenvalue of M^-1/2 K M^-1/2
+    assert ts.global_estimate == pytest.approx(2.0 / _exact_max_frequency(sol.mech), rel=1e-4)
+    assert ts.estimate == "global" and ts.governing == "global"
+    assert sol.dt == pytest.approx(s.safety_factor * ts.global_estimate)
+    # the wave-speed estimates are conservative with respect to 2/omega_max
+    assert ts.wave_speed <= ts.global_estimate
+    w = ExplicitSolver(plate_model, [], ExplicitSettings(duration=1e-3, time_step="wave_speed"))
+    assert w.dt == pytest.approx(s.safety_factor * ts.wave_speed)
+    assert w.time_step.governing in ("membrane", "shear", "rotation")
+
+
+def test_time_step_is_shortened_when_the_state_stiffens(plate_model):
+    sol = ExplicitSolver(plate_model, [], ExplicitSettings(duration=1e-3))
+    dt0 = sol.dt
+    assert not sol.check_time_step()  # the reference state: the step stands
+    # a 40 % biaxial stretch stiffens the Green-Lagrange membrane response (about 2x in E_t)
+    sol.state.x[:] = 1.4 * plate_model.positions
+    assert sol.check_time_step(iterations=6)
+    assert sol.dt < 0.85 * dt0
+    assert sol.step_changes and sol.step_changes[0]["old_dt"] == dt0
+    assert sol.nsteps == int(np.ceil(1e-3 / sol.dt - 1e-9))
 
 
 @pytest.mark.parametrize("nx,ny", [(26, 5), (51, 9)])

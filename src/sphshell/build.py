@@ -316,7 +316,8 @@ def build_settings(case: Case) -> ExplicitSettings | None:
         hourglass=s.hourglass, normal_filter=s.normal_filter, damping=s.damping,
         mass_scaling=s.mass_scaling, rotary_inertia_scaling=s.rotary_inertia_scaling,
         dynamic_relaxation=s.dynamic_relaxation, output_interval=o.history_interval,
-        field_interval=o.field_interval, threads=s.threads or None)
+        field_interval=o.field_interval, threads=s.threads or None,
+        time_step=s.time_step)
 
 
 def build_case(case: Case, file) -> BuiltCase:

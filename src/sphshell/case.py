@@ -255,6 +255,7 @@ class SolverSpec(Strict):
     rotary_inertia_scaling: Literal["auto"] | Positive = "auto"
     dynamic_relaxation: bool = False
     threads: Annotated[int, Field(ge=0)] = 0  # 0: automatic
+    time_step: Literal["global", "wave_speed"] = "global"  # which estimate sets dt
 
 
 # ---------------------------------------------------------------------------- outputs

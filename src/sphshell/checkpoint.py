@@ -31,6 +31,7 @@ def save_checkpoint(directory: Path, solver, meta: dict) -> Path:
     with open(tmp, "wb") as fh:
         np.savez(fh, t=np.array(st.t), x=st.x, v=st.v, R=st.R, d=st.d, omega=st.omega,
                  acc=solver.ws.acc, step_count=np.array(solver.step_count),
+                 dt=np.array(solver.dt),
                  meta=np.array(json.dumps(meta)))
         fh.flush()
         os.fsync(fh.fileno())
@@ -62,4 +63,6 @@ def restore(solver, data) -> None:
         getattr(st, name)[...] = data[name]
     solver.ws.acc[...] = data["acc"]
     solver.step_count = int(data["step_count"])
+    if "dt" in data:  # a step shortened during the run stays short
+        solver.set_time_step(float(data["dt"]))
     solver.refresh_forces()

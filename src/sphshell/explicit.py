@@ -2,13 +2,32 @@
 quasi-static controls (mass scaling, mass-proportional damping, dynamic relaxation) and the
 energy balance.
 
-Time step. The critical step of central differences is 2/omega_max. It is estimated from the
-wave speeds over the smallest particle spacing s (Belytschko et al., Nonlinear Finite Elements,
-Sec. 6.3): membrane  s / c_m, c_m = sqrt(E / (rho (1 - nu^2))); transverse shear  s / c_s,
-c_s = sqrt(k G / rho); rotations  2 / omega_r with omega_r^2 = (12 k G / (rho t^2) + (2 c_m / s)^2)
-/ s_I, s_I the rotary-inertia scale factor ("auto" makes omega_r <= 2 c_m / s, as is usual for
-explicit shells). It is checked against a power-iteration estimate of omega_max of the
-linearised discrete model; the smaller of the two limits times the safety factor is used.
+Time step. The critical step of central differences is 2/omega_max. Two estimates are formed
+and both are reported:
+
+* wave speeds over the smallest particle spacing s (Belytschko et al., Nonlinear Finite
+  Elements, Sec. 6.3): membrane  s / c_m, c_m = sqrt(E / (rho (1 - nu^2))); transverse shear
+  s / c_s, c_s = sqrt(k G / rho); rotations  2 / omega_r with
+  omega_r^2 = (12 k G / (rho t^2) + (2 c_m / s)^2) / s_I, s_I the rotary-inertia scale factor
+  ("auto" makes omega_r <= 2 c_m / s, as is usual for explicit shells);
+* the global estimate 2 / omega_max of the linearised discrete model (free body, lumped
+  masses and rotary inertias), omega_max^2 the largest eigenvalue of M^-1/2 K M^-1/2 found by
+  Lanczos iteration (scipy eigsh) with K v from central differences of the internal force.
+
+``time_step = "global"`` (the default) uses the safety factor times the global estimate, as
+Abaqus/Explicit does once its global estimator has settled (Abaqus Analysis User's Guide,
+"Explicit dynamic analysis", stability limit); the wave-speed estimates are conservative for
+the smoothed SPH stencils (1.6x below 2/omega_max for the paper's column). Because the
+estimate belongs to the reference state, the run re-checks it: every ``RECHECK_EVERY``
+output intervals a few power iterations from the last dominant mode give omega_max of the
+current state, and the step is shortened if it no longer lies within the safety factor.
+``time_step = "wave_speed"`` uses the smallest of all estimates times the safety factor.
+
+Dynamic relaxation. A kinetic-damping restart sets v_{n+1/2} = 0, i.e. x_{n+1} = x_n. The
+energy that central differences conserve for a mode of frequency omega is
+1/2 m v_{n+1/2}^2 + 1/2 k u_n u_{n+1}, which can be negative when omega dt > sqrt(2); a restart
+then raises it to 1/2 k u_n^2 and the restarts pump energy into the highest modes. With
+dynamic relaxation the global limit is therefore sqrt(2)/omega_max instead of 2/omega_max.
 """
 
 from __future__ import annotations
@@ -47,12 +66,15 @@ class ExplicitSettings:
     output_interval: float | None = None  # time between history outputs
     field_interval: float | None = None  # time between field outputs
     threads: int | None = None
+    time_step: str = "global"  # "global" (2/omega_max of the model) or "wave_speed"
 
     def __post_init__(self):
         if not self.duration > 0:
             raise ValueError("duration must be > 0")
         if not self.safety_factor > 0:
             raise ValueError("safety_factor must be > 0")
+        if self.time_step not in ("global", "wave_speed"):
+            raise ValueError(f"time_step must be 'global' or 'wave_speed', got {self.time_step!r}")
 
 
 @dataclass
@@ -141,6 +163,7 @@ def release_freed_memory() -> None:
         pass
 
 
+RECHECK_EVERY = 10  # output intervals between re-checks of the global time-step estimate
 SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
 # machine, but up to 10x slower when another process holds the second core)
 
@@ -234,20 +257,27 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
 
 @dataclass
 class TimeStep:
-    """The critical time step estimates and the step used."""
+    """The critical time step estimates (2/omega_max of each) and the step used."""
 
     membrane: float
     shear: float
     rotation: float
-    power_iteration: float
+    global_estimate: float  # 2/omega_max of the linearised model (inf if not computed)
     rotary_inertia_scale: float
     safety_factor: float
     dt: float
+    estimate: str = "global"  # which estimate sets dt: "global" or "wave_speed"
+
+    @property
+    def wave_speed(self) -> float:
+        return min(self.membrane, self.shear, self.rotation)
 
     @property
     def governing(self) -> str:
+        if self.estimate == "global" and math.isfinite(self.global_estimate):
+            return "global"
         lims = {"membrane": self.membrane, "shear": self.shear, "rotation": self.rotation,
-                "power_iteration": self.power_iteration}
+                "global": self.global_estimate}
         return min(lims, key=lims.get)
 
 
@@ -264,41 +294,76 @@ def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> fl
     return max(1.0, om_r2 / (2 * c_m / s) ** 2)
 
 
-def max_frequency(mech: Mechanics, iterations: int = 60, seed: int = 0,
-                  threads: int | None = None) -> float:
-    """omega_max of the linearised model at the reference state, by power iteration on
-    M^-1/2 K M^-1/2 with K v from central differences of the internal force (free body)."""
+def _generalised_scaling(mech: Mechanics):
+    """1/sqrt of the lumped mass of each of the 5 generalised coordinates, shape (n, 5)."""
+    w = np.empty((mech.model.n, 5))
+    w[:, :3] = (1.0 / np.sqrt(mech.mass))[:, None]
+    w[:, 3:] = (1.0 / np.sqrt(mech.inertia))[:, None]
+    return w
+
+
+def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=None):
+    """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
+    generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
+    ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`)."""
+    from .tangent import apply_increment, generalized_forces_of
+
+    w = _generalised_scaling(mech)
+    q = np.asarray(z, float).reshape(-1, 5) * w
+    eps = min(1e-7 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
+                                                           1e-300),
+              1e-7 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
+    g = []
+    for sgn in (1.0, -1.0):
+        xs, ds, _ = apply_increment(x, d, None, sgn * eps * q, axes)
+        internal_forces(mech, xs, ds, ws=ws, threads=threads)
+        g.append(generalized_forces_of(ws, axes).reshape(-1, 5))
+    return (-(g[0] - g[1]) / (2.0 * eps) * w).ravel()
+
+
+def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None, v0=None,
+                  tol: float = 1e-4, return_mode: bool = False):
+    """omega_max of the linearised free model at (x, d) (default: the reference state): the
+    square root of the largest eigenvalue of M^-1/2 K M^-1/2 (Lanczos, scipy eigsh), K v by
+    central differences of the internal force. With return_mode, also the unit eigenvector
+    (5n,) in mass-scaled generalised coordinates (a start vector for later checks)."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    from .tangent import rotation_axes
+
     m = mech.model
-    n = m.n
-    rng = np.random.default_rng(seed)
-    z = rng.standard_normal((n, 6))
-    sm = np.sqrt(np.repeat(mech.mass[:, None], 3, 1))
-    si = np.sqrt(np.repeat(mech.inertia[:, None], 3, 1))
-    ws = Workspace.allocate(n, outputs=False)
+    x = m.positions if x is None else x
+    d = m.normals if d is None else d
+    axes = rotation_axes(m, d)
+    ws = Workspace.allocate(m.n, outputs=False)
+    op = LinearOperator((5 * m.n, 5 * m.n), dtype=float,
+                        matvec=lambda z: stiffness_product(mech, x, d, axes, z, ws, threads))
+    if v0 is None:
+        v0 = np.random.default_rng(0).standard_normal(5 * m.n)
+    lam, vec = eigsh(op, k=1, which="LA", v0=v0, tol=tol, ncv=min(5 * m.n - 1, 24))
+    omega = math.sqrt(max(float(lam[0]), 0.0))
+    return (omega, vec[:, 0]) if return_mode else omega
+
+
+def current_max_frequency(mech: Mechanics, x, d, R, z, iterations: int = 3,
+                          threads: int | None = None):
+    """(omega, z'): a lower bound on omega_max of the current state by a few power iterations
+    from the mode z of an earlier state (the Rayleigh quotient of the last iterate)."""
+    from .tangent import rotation_axes
+
+    axes = rotation_axes(mech.model, d, R)
+    ws = Workspace.allocate(mech.model.n, outputs=False)
     lam = 0.0
     for _ in range(iterations):
-        z /= np.linalg.norm(z)
-        u = z[:, :3] / sm
-        th = z[:, 3:] / si
-        th -= np.sum(th * m.normals, 1, keepdims=True) * m.normals
-        eps = 1e-7 * float(np.max(m.spacing)) / max(float(np.max(np.abs(u))), 1e-300)
-        out = []
-        for sgn in (1.0, -1.0):
-            x = m.positions + sgn * eps * u
-            d = np.array([kernels.rodrigues(*(sgn * eps * th[i])) @ m.normals[i] for i in range(n)])
-            internal_forces(mech, x, d, ws=ws, threads=threads)
-            out.append(np.hstack([ws.f_cons.copy(), ws.tau.copy()]))
-        Kz = -(out[0] - out[1]) / (2 * eps)
-        Kz[:, :3] /= sm
-        Kz[:, 3:] /= si
-        lam = float(np.sum(Kz * z))
+        z = z / np.linalg.norm(z)
+        Kz = stiffness_product(mech, x, d, axes, z, ws, threads)
+        lam = float(z @ Kz)
         z = Kz
-    return math.sqrt(max(lam, 0.0))
+    return math.sqrt(max(lam, 0.0)), z / np.linalg.norm(z)
 
 
-def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics | None = None,
-                       power_iteration: bool = True) -> TimeStep:
-    """Wave-speed estimates of the critical step (and a power-iteration check), see module doc."""
+def wave_speed_limits(model: Model, settings: ExplicitSettings):
+    """(membrane, shear, rotation) limits of the step and the rotary-inertia scale (module doc)."""
     mat = model.material
     rho = mat.rho * settings.mass_scaling
     s = float(np.min(model.min_pair_distance))
@@ -307,12 +372,26 @@ def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics
     c_s = math.sqrt(mat.shear_factor * mat.G / rho)
     s_I = rotary_inertia_scale(model, settings.rotary_inertia_scaling, settings.mass_scaling)
     om_r = math.sqrt((12 * mat.shear_factor * mat.G / (rho * t * t) + (2 * c_m / s) ** 2) / s_I)
-    dt_m, dt_s, dt_r = s / c_m, s / c_s, 2.0 / om_r
-    dt_p = math.inf
-    if power_iteration and mech is not None:
-        dt_p = 2.0 / max_frequency(mech, threads=settings.threads)
-    dt = settings.safety_factor * min(dt_m, dt_s, dt_r, dt_p)
-    return TimeStep(dt_m, dt_s, dt_r, dt_p, s_I, settings.safety_factor, dt)
+    return s / c_m, s / c_s, 2.0 / om_r, s_I
+
+
+def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics | None = None,
+                       global_estimate: bool = True, omega_max: float | None = None) -> TimeStep:
+    """The step of a run: the safety factor times the global estimate 2/omega_max (default)
+    or times the smallest estimate (``time_step = "wave_speed"``, or without ``mech``)."""
+    dt_m, dt_s, dt_r, s_I = wave_speed_limits(model, settings)
+    dt_g = math.inf
+    if omega_max is not None:
+        dt_g = 2.0 / omega_max
+    elif global_estimate and mech is not None:
+        dt_g = 2.0 / max_frequency(mech, threads=settings.threads)
+    g = dt_g / math.sqrt(2.0) if settings.dynamic_relaxation else dt_g
+    if settings.time_step == "global" and math.isfinite(g):
+        estimate, limit = "global", g
+    else:
+        estimate, limit = "wave_speed", min(dt_m, dt_s, dt_r, g)
+    return TimeStep(dt_m, dt_s, dt_r, dt_g, s_I, settings.safety_factor,
+                    settings.safety_factor * limit, estimate)
 
 
 @dataclass
@@ -381,7 +460,7 @@ class ExplicitSolver:
     """
 
     def __init__(self, model: Model, conditions, settings: ExplicitSettings,
-                 power_iteration: bool = True):
+                 global_estimate: bool = True):
         self.model = model
         self.settings = settings
         self.boundary: BoundaryArrays = compile_boundary(model, conditions)
@@ -389,13 +468,18 @@ class ExplicitSolver:
         self.mech = Mechanics(model, model.mass * settings.mass_scaling,
                               model.rotary_inertia * settings.mass_scaling * s_I,
                               settings.hourglass, settings.viscosity)
-        self.time_step = critical_time_step(model, settings, self.mech, power_iteration)
+        self.threads = settings.threads or default_threads(model.n)
+        self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
+        omega = None
+        if global_estimate:
+            omega, self._mode = max_frequency(self.mech, threads=self.threads, return_mode=True)
+        self.time_step = critical_time_step(model, settings, self.mech, omega_max=omega)
         self.dt = self.time_step.dt
         self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
+        self.step_changes: list[dict] = []  # steps shortened by the re-checks
         self.state = State.reference(model)
         self.ws = Workspace.allocate(model.n, outputs=False)
         self.step_count = 0
-        self.threads = settings.threads or default_threads(model.n)
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
                         threads=self.threads)
         release_freed_memory()
@@ -432,7 +516,31 @@ class ExplicitSolver:
         st = self.state
         return {"t": st.t, "x": st.x.copy(), "v": st.v.copy(), "R": st.R.copy(),
                 "d": st.d.copy(), "omega": st.omega.copy(), "acc": self.ws.acc.copy(),
-                "step_count": self.step_count}
+                "step_count": self.step_count, "dt": self.dt}
+
+    def set_time_step(self, dt: float):
+        """Continue with step dt; the step count to the end of the analysis follows."""
+        self.dt = float(dt)
+        remaining = max(self.settings.duration - self.state.t, 0.0)
+        self.nsteps = self.step_count + int(math.ceil(remaining / self.dt - 1e-9))
+
+    def check_time_step(self, iterations: int = 3) -> bool:
+        """Re-check the global estimate at the current state (module doc); shortens the step
+        if it exceeds the safety factor times 2/omega_max now. True if it was shortened."""
+        if self._mode is None or self.time_step.estimate != "global":
+            return False
+        st = self.state
+        omega, self._mode = current_max_frequency(self.mech, st.x, st.d, st.R, self._mode,
+                                                  iterations, self.threads)
+        limit = self.settings.safety_factor * 2.0 / max(omega, 1e-300)
+        if self.settings.dynamic_relaxation:
+            limit /= math.sqrt(2.0)
+        if self.dt <= 1.005 * limit:  # 0.5 %: well above the noise of the estimates
+            return False
+        self.step_changes.append({"time": st.t, "step": self.step_count, "old_dt": self.dt,
+                                  "new_dt": limit})
+        self.set_time_step(limit)
+        return True
 
     def diagnose(self, balance_limit: float = 0.05, strain_limit: float = 0.5):
         """None if the state is sound, else a DivergenceError describing the first problem."""
@@ -469,13 +577,17 @@ class ExplicitSolver:
         """Integrate to the end of the analysis; returns the wall time in seconds."""
         s = self.settings
         interval = s.output_interval or s.duration / 200.0
-        chunk = max(1, int(round(interval / self.dt)))
         t0 = time.perf_counter()
         if monitor is not None and initial_output:
             monitor(self)
+        outputs = 0
         while self.step_count < self.nsteps:
+            chunk = max(1, int(round(interval / self.dt)))
             k = min(chunk, self.nsteps - self.step_count)
             self.step(k)
+            outputs += 1
+            if outputs % RECHECK_EVERY == 0:
+                self.check_time_step()
             if monitor is not None:
                 monitor(self)
             if progress is not None:

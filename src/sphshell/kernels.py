@@ -801,7 +801,9 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
     damping dissipation, normal-filter dissipation, kinetic-damping removal, kinetic energy].
     """
     n = x.shape[0]
-    rot_free = rot_mode == 0
+    rot_free = np.empty(n, np.bool_)  # a loop: an array expression compiles numba's broadcast
+    for a in range(n):                 # error formatting (seconds of a cold start)
+        rot_free[a] = rot_mode[a] == 0
     basis = np.empty((4, 3))  # scratch of the constraint step
     Rrel = np.empty((3, 3))
     load_scale = np.empty(len(ld_p))  # amplitude of each load at t (no (n, 3) load array)
@@ -851,8 +853,10 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
             acc[4] += removed
             ke -= removed
         acc[5] = ke
-        v[:] = v_new
-        omega[:] = omega_new
+        for a in range(n):  # element loops, not v[:] = v_new (see rot_free)
+            for k in range(3):
+                v[a, k] = v_new[a, k]
+                omega[a, k] = omega_new[a, k]
         _update_configuration(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
             # filtered directors go to v_new, free once copied to v (no array of their own)

@@ -44,10 +44,10 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
         "neighbours_mean": float(counts.mean()), "neighbours_max": int(counts.max()),
         "dt": ts.dt, "dt_governing": ts.governing, "dt_membrane": ts.membrane,
         "dt_shear": ts.shear, "dt_rotation": ts.rotation,
-        "dt_power_iteration": ts.power_iteration, "safety_factor": ts.safety_factor,
+        "dt_global": ts.global_estimate, "safety_factor": ts.safety_factor,
         "rotary_inertia_scale": ts.rotary_inertia_scale, "steps": solver.nsteps,
         "threads": solver.threads, "memory_bytes": int(nbytes),
-        # ~65 ns per particle-neighbour pair and step measured on one core (benchmarks/)
+        # ~65 ns per particle-neighbour pair and step at small N on one core (benchmarks/)
         "run_time_estimate_s": float(solver.nsteps * counts.sum() * 65e-9 / solver.threads),
     }
 
@@ -197,7 +197,8 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     e = solver.energies
     summary.update({
         "status": status, "steps_done": solver.step_count, "time_reached": solver.state.t,
-        "wall_time_s": wall, "energies": e.as_dict(),
+        "wall_time_s": wall, "time_step_changes": solver.step_changes,
+        "energies": e.as_dict(),
         "energy_balance_error": e.relative_balance_error,
         "kinetic_to_internal_max": _ke_ratio(header, data),
         "history": history_extremes(columns, data),
