@@ -18,9 +18,11 @@ and both are reported:
 Abaqus/Explicit does once its global estimator has settled (Abaqus Analysis User's Guide,
 "Explicit dynamic analysis", stability limit); the wave-speed estimates are conservative for
 the smoothed SPH stencils (1.6x below 2/omega_max for the paper's column). Because the
-estimate belongs to the reference state, the run re-checks it: every ``RECHECK_EVERY``
-output intervals a few power iterations from the last dominant mode give omega_max of the
-current state, and the step is shortened if it no longer lies within the safety factor.
+estimate belongs to the reference state, the run re-checks it: every ``RECHECK_STEPS`` steps
+two power iterations from the last dominant mode give a lower bound on omega_max of the
+current state, and the step is shortened if it no longer lies within the safety factor (a
+safety net, not a proof: a new stiffest mode elsewhere is found only slowly; the energy
+balance check of :meth:`ExplicitSolver.diagnose` is the backstop).
 ``time_step = "wave_speed"`` uses the smallest of all estimates times the safety factor.
 
 Dynamic relaxation. A kinetic-damping restart sets v_{n+1/2} = 0, i.e. x_{n+1} = x_n. The
@@ -163,7 +165,7 @@ def release_freed_memory() -> None:
         pass
 
 
-RECHECK_EVERY = 10  # output intervals between re-checks of the global time-step estimate
+RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate
 SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
 # machine, but up to 10x slower when another process holds the second core)
 
@@ -524,7 +526,7 @@ class ExplicitSolver:
         remaining = max(self.settings.duration - self.state.t, 0.0)
         self.nsteps = self.step_count + int(math.ceil(remaining / self.dt - 1e-9))
 
-    def check_time_step(self, iterations: int = 3) -> bool:
+    def check_time_step(self, iterations: int = 2) -> bool:
         """Re-check the global estimate at the current state (module doc); shortens the step
         if it exceeds the safety factor times 2/omega_max now. True if it was shortened."""
         if self._mode is None or self.time_step.estimate != "global":
@@ -580,13 +582,12 @@ class ExplicitSolver:
         t0 = time.perf_counter()
         if monitor is not None and initial_output:
             monitor(self)
-        outputs = 0
         while self.step_count < self.nsteps:
             chunk = max(1, int(round(interval / self.dt)))
             k = min(chunk, self.nsteps - self.step_count)
+            before = self.step_count
             self.step(k)
-            outputs += 1
-            if outputs % RECHECK_EVERY == 0:
+            if self.step_count // RECHECK_STEPS > before // RECHECK_STEPS:
                 self.check_time_step()
             if monitor is not None:
                 monitor(self)

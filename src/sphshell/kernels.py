@@ -85,7 +85,7 @@ def _twins(loop):
     twin.__qualname__ = loop.__qualname__ + "_serial"
     twin.__module__ = loop.__module__
     twin.__doc__ = loop.__doc__
-    return njit(cache=True, parallel=True)(loop), njit(cache=True)(twin)
+    return njit(cache=True, parallel=True, nogil=True)(loop), njit(cache=True, nogil=True)(twin)
 
 
 def _variants(func, **calls):
@@ -104,7 +104,7 @@ def _variants(func, **calls):
         copy.__qualname__ = func.__qualname__ + suffix
         copy.__module__ = func.__module__
         copy.__doc__ = func.__doc__
-        out.append(njit(cache=True)(copy))
+        out.append(njit(cache=True, nogil=True)(copy))
     return tuple(out)
 
 

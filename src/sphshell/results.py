@@ -15,6 +15,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -201,6 +202,26 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
                     value = max(value, peak)
                     at = float(d3[1] + dv)
     return {"value": value, "displacement": at, "index": i}
+
+
+def _import_postprocessing():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+
+    from . import verification  # noqa: F401  (scipy.integrate, scipy.special)
+
+
+def preload_postprocessing() -> threading.Thread:
+    """Import matplotlib and the verification module in a background thread.
+
+    They are needed only after the run (plots, critical loads) and take about 1.5 s to
+    import; the compiled kernels release the GIL, so the import runs on an idle core while
+    the solver runs instead of after it.
+    """
+    t = threading.Thread(target=_import_postprocessing, name="sphshell-preload", daemon=True)
+    t.start()
+    return t
 
 
 def make_plots(directory: Path, header, data, plots, title: str):

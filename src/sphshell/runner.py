@@ -19,9 +19,9 @@ from .case import HistorySpec
 from .checkpoint import case_digest, load_checkpoint, restore, save_checkpoint
 from .explicit import DivergenceError, ExplicitSolver
 from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns,
-                      history_extremes, limit_load, make_plots, read_history, write_json_atomic,
+                      history_extremes, limit_load, make_plots, preload_postprocessing,
+                      read_history, write_json_atomic,
                       write_pvd)
-from .verification import critical_load_bilinear, critical_load_from_postbuckling
 
 
 def history_requests(case):
@@ -63,6 +63,8 @@ def _ke_ratio(header, data):
 
 
 def _detect_loads(case, header, data) -> dict:
+    from .verification import critical_load_bilinear, critical_load_from_postbuckling
+
     out = {}
     col = {n: i for i, n in enumerate(header)}
     spec = case.output.critical_load
@@ -121,6 +123,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     case = built.case
     case_text = built.file.read_text(encoding="utf-8")
     digest = case_digest(case_text)
+    preload_postprocessing()
     solver = ExplicitSolver(built.model, built.conditions, built.settings)
     requests = history_requests(case)
     columns = history_columns(requests)
