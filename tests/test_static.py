@@ -78,6 +78,44 @@ def test_static_column_path_against_the_elastica(tmp_path):
     assert np.max(np.abs(P[sel] / ref - 1)) < 0.04
 
 
+def test_a_long_first_step_does_not_jump_across_the_knee(tmp_path):
+    """The case's default first increment (1.2 mm) is three times the shortening at the knee
+    (0.41 mm): it used to converge on the unstable side (68 kN, a negative eigenvalue), record
+    a spurious bifurcation and switch back. The step is now cut to the eigenvalue's crossing."""
+    try:
+        path = _variant(tmp_path, COLUMN, "column_static_knee", 'analysis = "static"',
+                        "[static]\nlpf_max = 0.1")
+        s = run_analysis(build_case(load_case(path), path), tmp_path / "out", progress=False)
+    finally:
+        path.unlink()
+    assert s["status"] == "completed"
+    d = np.loadtxt(tmp_path / "out" / "history.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "out" / "history.csv").read_text().splitlines()[0].split(",")
+    D, P = d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
+    assert np.all(np.diff(D) > 0)  # one path, forward
+    assert P.max() < 1.02 * 21589.8  # no state beyond the knee on the unstable side
+    assert not any(c["kind"] == "bifurcation" for c in s["critical_points"])
+
+
+def test_response_step_resolves_an_approaching_extremum():
+    from sphshell.static import response_step
+
+    def y(s):  # a peak of 100 at s = 10, curvature -2
+        return 100.0 - (s - 10.0) ** 2
+
+    near = [(s, y(s)) for s in (4.0, 6.0, 8.0)]  # the vertex is 2 ahead, one step
+    ds = response_step(near, 1e-3, 2.0)
+    # |y''| ds^2 / 8 = tol |y|: 2 ds^2 / 8 = 1e-3 * 96
+    assert ds == pytest.approx(np.sqrt(8e-3 * 96.0 / 2.0))
+    far = [(s, y(s)) for s in (-20.0, -18.0, -16.0)]  # 26 ahead: no restriction yet
+    assert response_step(far, 1e-3, 2.0) == np.inf
+    past = [(s, y(s)) for s in (11.0, 13.0, 15.0)]  # falling: the peak is behind
+    assert response_step(past, 1e-3, 2.0) == np.inf
+    straight = [(s, 3.0 * s) for s in (1.0, 2.0, 3.0)]
+    assert response_step(straight, 1e-3, 1.0) == np.inf
+    assert response_step(near, 0.0, 2.0) == np.inf  # switched off
+
+
 def test_static_arch_passes_its_limit_point():
     path = ROOT / "examples" / "semicircular_arch_static.toml"
     import tempfile
@@ -91,6 +129,10 @@ def test_static_arch_passes_its_limit_point():
     assert lim["value"] == pytest.approx(45298.5, rel=0.045)
     assert 40.0 < lim["displacement"] < 55.0
     assert d[-1, 1] == pytest.approx(110.0, rel=1e-3)  # continued to 110 mm
+    # the steps close in on the peak: its neighbours lie within 0.5 % of the largest sample
+    # (with the iteration count alone they were 9.6 mm apart and 0.45 % low on 9 x 93)
+    i = int(np.argmax(d[:, 2]))
+    assert np.all(d[i - 1:i + 2, 2] > 0.995 * d[i, 2])
 
 
 def test_under_supported_static_model_names_the_free_dofs(tmp_path, capsys):

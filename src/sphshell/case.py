@@ -236,6 +236,9 @@ class StaticSpec(Strict):
     force_tolerance: Positive = 1e-6
     detect_bifurcation: bool = True
     branch_switch: bool = True
+    # step control near an extremum of the limit-load (else lambda) curve: the error of the
+    # sampled extremum, relative (0: the iteration count alone sets the steps)
+    response_tolerance: Annotated[float, Field(ge=0)] = 1e-3
 
 
 class BuckleSpec(Strict):

@@ -262,6 +262,20 @@ def _hourglass(case) -> float:
     return case.solver.hourglass if case.solver is not None else 0.05
 
 
+def _response(case, sets):
+    """The history value whose curve a static run's steps resolve: the load of the case's
+    limit-load request, else that of its critical-load request, else None (lambda)."""
+    spec = case.output.limit_load or case.output.critical_load
+    if spec is None:
+        return None
+    for h in history_requests(case):
+        cols = history_columns([h])
+        if spec.load in cols:
+            k = cols.index(spec.load)
+            return lambda sv: evaluate_history(sv, [h], sets)[k]
+    return None
+
+
 def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     """Static path (Newton or arc length); history rows are converged increments and the
     ``time`` column is the load proportionality factor lambda."""
@@ -274,7 +288,9 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
                               newton=sp.newton,
                               force_tolerance=sp.force_tolerance,
                               detect_bifurcation=sp.detect_bifurcation,
-                              branch_switch=sp.branch_switch, hourglass=_hourglass(case))
+                              branch_switch=sp.branch_switch, hourglass=_hourglass(case),
+                              response=_response(case, built.sets),
+                              response_tolerance=sp.response_tolerance)
     from .case import CaseError
     from .static import UnderSupportedError
     try:

@@ -15,9 +15,23 @@ weighted by a length L_c so that the norm is homogeneous): |du_F|^2 + dlambda^2 
 + psi^2 dlambda^2 |f_hat|^2 / k_ref^2 = ds^2 (psi = 1 only matters for force-driven cases).
 The root of Crisfield's quadratic is the one that keeps the path going forward.
 
+Step control. The arc length of the next increment follows the iteration count of the last
+one (ds sqrt(target / iterations), at most max_arc_factor ds0) and, so that peaks and knees of
+the response y(s) the user asked for (the load of a limit-load request, else lambda) are
+sampled densely enough to be read off the history, the curvature of y along the path: where
+the chord slope y' and the second divided difference y'' of the last three converged states
+put an extremum of y less than two steps ahead, the step is bounded by
+|y''| ds^2 / 8 <= response_tolerance |y| (the error of the sampled extremum), with ds0/8 as
+the floor. Without it a limit load is only as good as the nearest increment (the 9 x 93
+arch: samples 9.6 mm apart around the peak, 0.45 % below it).
+
 Critical points. A limit point is where lambda passes a maximum along the path; a bifurcation
 point is where the lowest eigenvalue of K_FF changes sign while lambda keeps increasing
-(eigsh, shift-invert about 0). At a bifurcation the path is continued on the secondary branch
+(eigsh, shift-invert about 0). When the crossing lies in the first three quarters of an
+increment, the increment is undone and retried with the arc length cut to just before it (at
+most three times), so the crossing is located within the last quarter of a step and a long
+step cannot jump across a knee onto the unstable side of a path (the imperfect column's first
+step of 1.2 mm did: 68 kN). At a bifurcation the path is continued on the secondary branch
 by adding the critical mode, scaled to the current arc length, to the state (branch switching).
 """
 
@@ -59,6 +73,10 @@ class StaticSettings:
     detect_bifurcation: bool = True
     branch_switch: bool = True
     stop: object = None  # callable(solver) -> bool, e.g. a displacement reached
+    response: object = None  # callable(solver) -> float whose curve the steps resolve
+    #                          (default: lambda), e.g. the load of a limit-load request
+    response_tolerance: float = 1e-3  # step control near an extremum of y: |y''| ds^2 / 8 <=
+    #                                    tol |y|, the error of the sampled extremum (0: off)
 
 
 @dataclass
@@ -143,6 +161,26 @@ class SubmatrixMaps:
         self._check(K)
         m, i, p, shape = self.fp
         return sp.csr_matrix((K.data[m], i, p), shape=shape)
+
+
+def response_step(curve, tolerance: float, ds: float) -> float:
+    """Largest next arc length that keeps the sampled extremum of y(s) within tolerance |y|.
+
+    From the last three (arc length, y) samples: the chord slope y' and the second divided
+    difference y''. Where y heads for an extremum (y' y'' < 0) less than two steps ds ahead
+    (|y' / y''| < 2 ds), the distance from the extremum to the nearest sample, at most ds/2,
+    costs |y''| ds^2 / 8 of y, so ds <= sqrt(8 tolerance |y| / |y''|). Elsewhere: inf.
+    """
+    if tolerance <= 0 or len(curve) < 3:
+        return math.inf
+    (s0, y0), (s1, y1), (s2, y2) = curve[-3:]
+    if not (s1 > s0 and s2 > s1):
+        return math.inf
+    slope = (y2 - y1) / (s2 - s1)
+    y2nd = 2.0 * (slope - (y1 - y0) / (s1 - s0)) / (s2 - s0)
+    if slope * y2nd >= 0.0 or abs(slope) >= 2.0 * ds * abs(y2nd) or y2 == 0.0:
+        return math.inf
+    return math.sqrt(8.0 * tolerance * abs(y2) / abs(y2nd))
 
 
 class StaticSolver:
@@ -328,8 +366,11 @@ class StaticSolver:
         ds = ds0
         prev = (s.initial_increment * du_t, s.initial_increment)
         eig_prev, _ = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
+        response = s.response if s.response is not None else (lambda sv: sv.lpf)
+        curve = [(0.0, float(response(self)))]  # (arc length, response) of the smooth stretch
         lpf_hist = [0.0]
         switched = just_switched = False
+        closing_in = 0  # step cuts towards the current zero crossing of the lowest eigenvalue
         for inc in range(1, s.max_increments + 1):
             snap = self.snapshot()
             ok, iters, step = self._increment(ds, prev)
@@ -342,11 +383,22 @@ class StaticSolver:
                                    f"length cut to {ds:.3g}")
                     break
                 continue
+            eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
+            if (eig_prev > 0 > eig and self.lpf > lpf_hist[-1] and closing_in < 3
+                    and eig_prev / (eig_prev - eig) < 0.75):
+                # the lowest eigenvalue crossed zero early in the step (a long step may even
+                # land on the unstable side of a knee): go back and close in on the crossing
+                self.restore(snap)
+                ds *= max(0.9 * eig_prev / (eig_prev - eig), 0.05)
+                closing_in += 1
+                continue
+            closing_in = 0
             prev = step
             self.step_count = inc
+            arc = math.sqrt(self._norm2(step[0], step[1]))
+            curve.append((curve[-1][0] + arc, float(response(self))))
             res.lpf.append(self.lpf)
             res.iterations.append(iters)
-            eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
             res.lowest_eigenvalue.append(eig)
             if (len(lpf_hist) >= 2 and lpf_hist[-1] > lpf_hist[-2] and self.lpf < lpf_hist[-1]
                     and not just_switched):  # (a switch drops lambda to the branch: no limit)
@@ -366,10 +418,12 @@ class StaticSolver:
                 if s.branch_switch and not switched and mode is not None:
                     prev = (self._switch_branch(mode, ds), 0.0)  # go on along the mode
                     switched = just_switched = True
+                    curve = [(0.0, float(response(self)))]  # the switch is a jump in y
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
                 break
             target = s.target_iterations * (3 if s.newton == "modified" else 1)
             ds = min(ds * math.sqrt(target / max(iters, 1)), s.max_arc_factor * ds0)
+            ds = max(min(ds, response_step(curve, s.response_tolerance, ds)), min(ds, ds0 / 8.0))
         return res
 
     def _switch_branch(self, mode, ds):
