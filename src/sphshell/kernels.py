@@ -785,6 +785,34 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
                np.empty((3, 3)))
 
 
+def _energy_loop(damping, mass, inertia, reac_f, reac_m, f_visc, v, v_new, omega, omega_new):
+    """Energy rates of a step with v_n = (v_{n-1/2} + v_{n+1/2})/2 (exact for the kinetic
+    energy): (support work, viscous dissipation, damping dissipation) per unit time and the
+    kinetic energy of v_{n+1/2}; then v, omega <- v_{n+1/2}, omega_{n+1/2} (the same pass)."""
+    n = v.shape[0]
+    w_ext = 0.0
+    d_visc = 0.0
+    d_damp = 0.0
+    ke = 0.0
+    for a in prange(n):
+        ma = mass[a]
+        ia = inertia[a]
+        for k in range(3):
+            vm = 0.5 * (v[a, k] + v_new[a, k])
+            om = 0.5 * (omega[a, k] + omega_new[a, k])
+            w_ext += reac_f[a, k] * vm + reac_m[a, k] * om
+            d_visc -= f_visc[a, k] * vm
+            d_damp += damping * (ma * v[a, k] * vm + ia * omega[a, k] * om)
+            ke += 0.5 * (ma * v_new[a, k] ** 2 + ia * omega_new[a, k] ** 2)
+            v[a, k] = v_new[a, k]
+            omega[a, k] = omega_new[a, k]
+    return w_ext, d_visc, d_damp, ke
+
+
+_energy_parallel, _energy_serial = _twins(_energy_loop)
+_energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _variants
+
+
 def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
                 mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
@@ -818,24 +846,14 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                    rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
                    amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
-        # energy accounting with v_n = (v_{n-1/2} + v_{n+1/2})/2: exact for the kinetic energy
-        w_ext = 0.0
-        d_visc = 0.0
-        d_damp = 0.0
-        ke = 0.0
-        for a in range(n):
-            for k in range(3):
-                vm = 0.5 * (v[a, k] + v_new[a, k])
-                om = 0.5 * (omega[a, k] + omega_new[a, k])
-                w_ext += reac_f[a, k] * vm + reac_m[a, k] * om
-                d_visc -= f_visc[a, k] * vm
-                d_damp += damping * (mass[a] * v[a, k] * vm + inertia[a] * omega[a, k] * om)
-                ke += 0.5 * (mass[a] * v_new[a, k] ** 2 + inertia[a] * omega_new[a, k] ** 2)
-        for j in range(len(ld_p)):  # work of the loads
+        w_loads = 0.0
+        for j in range(len(ld_p)):  # work of the loads (before v is overwritten)
             a = ld_p[j]
             for k in range(3):
-                w_ext += load_scale[j] * ld_vec[j, k] * 0.5 * (v[a, k] + v_new[a, k])
-        acc[0] += dt * w_ext
+                w_loads += load_scale[j] * ld_vec[j, k] * 0.5 * (v[a, k] + v_new[a, k])
+        w_ext, d_visc, d_damp, ke = _energy_pass(damping, mass, inertia, reac_f, reac_m, f_visc,
+                                                 v, v_new, omega, omega_new)
+        acc[0] += dt * (w_ext + w_loads)
         acc[1] += dt * d_visc
         acc[2] += dt * d_damp
         if kinetic_damping and ke < acc[5]:
@@ -844,19 +862,15 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
             for a in range(n):
                 for k in range(3):
                     if trans_mode[a, k] == 0:
-                        removed += 0.5 * mass[a] * v_new[a, k] ** 2
-                        v_new[a, k] = 0.0
+                        removed += 0.5 * mass[a] * v[a, k] ** 2
+                        v[a, k] = 0.0
                 if rot_free[a]:
                     for k in range(3):
-                        removed += 0.5 * inertia[a] * omega_new[a, k] ** 2
-                        omega_new[a, k] = 0.0
+                        removed += 0.5 * inertia[a] * omega[a, k] ** 2
+                        omega[a, k] = 0.0
             acc[4] += removed
             ke -= removed
         acc[5] = ke
-        for a in range(n):  # element loops, not v[:] = v_new (see rot_free)
-            for k in range(3):
-                v[a, k] = v_new[a, k]
-                omega[a, k] = omega_new[a, k]
         _update_configuration(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
             # filtered directors go to v_new, free once copied to v (no array of their own)
@@ -873,5 +887,6 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
 
 _advance = _variants(_advance_py, internal_forces=_internal_forces,
                      _integrate_velocities=_integrate_velocities,
-                     _update_configuration=_update_configuration, _normal_filter=_normal_filter)
+                     _update_configuration=_update_configuration, _normal_filter=_normal_filter,
+                     _energy_pass=(_energy_parallel, _energy_serial))
 advance = _by_threads(_advance, "advance", _advance_py.__doc__)
