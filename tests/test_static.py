@@ -161,6 +161,14 @@ def test_limit_load_interpolates_sparse_static_samples():
     assert fine["index"] == plain["index"]
 
 
+def test_limit_load_interpolates_a_peak_between_two_near_equal_samples():
+    from sphshell.results import limit_load
+    D = np.array([0.0, 41.6, 45.2, 49.1, 53.3, 59.2])
+    P = 43650.0 - 12.0 * (D - 47.3) ** 2  # the vertex between the samples at 45.2 and 49.1
+    r = limit_load(D, P, interpolate=True)
+    assert r["value"] == pytest.approx(43650.0) and r["displacement"] == pytest.approx(47.3)
+
+
 def test_limit_load_interpolation_rejects_a_kinked_unevenly_sampled_peak():
     from sphshell.results import limit_load
     D = np.array([0.0, 10.0, 20.0, 21.0])

@@ -175,7 +175,7 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
     With ``interpolate`` (sparse histories: the converged increments of a static path) the
     maximum is the vertex of the parabola P(D) through the largest sample and its two
     neighbours, when the three are evenly enough spaced (ratio <= 3), the parabola is concave and
-    its vertex lies between the neighbours, less than half the smaller drop above the sample.
+    its vertex lies between the neighbours, less than half the larger drop above the sample.
     """
     P = np.asarray(load, float)
     D = np.asarray(displacement, float)
@@ -196,8 +196,9 @@ def limit_load(displacement, load, drop: float = 0.02, significant: float = 0.5,
             if c2 < 0:
                 dv = -c1 / (2.0 * c2)
                 peak = float(np.polyval([c2, c1, p3[1]], dv))
-                # a smooth maximum lies less than half the smaller drop above the largest sample
-                bound = p3[1] + 0.5 * min(p3[1] - p3[0], p3[1] - p3[2])
+                # a smooth maximum rises less than half the larger drop above the largest sample
+                # (the smaller one vanishes when the peak lies between two near-equal samples)
+                bound = p3[1] + 0.5 * max(p3[1] - p3[0], p3[1] - p3[2])
                 if min(d3 - d3[1]) <= dv <= max(d3 - d3[1]) and peak <= bound:
                     value = max(value, peak)
                     at = float(d3[1] + dv)
