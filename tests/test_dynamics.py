@@ -88,6 +88,32 @@ def test_global_time_step_is_the_stability_limit_of_the_discrete_model(plate_mod
     assert w.time_step.governing in ("membrane", "shear", "rotation")
 
 
+@pytest.mark.parametrize("mu", [1.0, 4.0])
+def test_global_limit_with_artificial_viscosity_is_the_stability_limit(steel, mu):
+    """A free strip with random velocities: stable at 0.95 x the global limit, unstable at
+    1.2 x, for the paper's smallest and largest viscosity (at mu = 4 the most damped mode sets
+    the limit, 0.66 x 2/omega_max)."""
+    g = rectangular_plate(200.0, 10.0, 50, 5)
+    m = model_from_geometry(g, 5.0, steel)
+    s = ExplicitSettings(duration=1e-3, viscosity=mu)
+    ts = ExplicitSolver(m, [], s).time_step
+    if mu > 2.0:
+        assert ts.damping_ratio > 1.0 and ts.global_estimate < 0.8 * 2.0 / _exact_max_frequency(
+            ExplicitSolver(m, [], s, global_estimate=False).mech)
+    grown = {}
+    for factor in (0.95, 1.2):
+        sol = ExplicitSolver(m, [], s, global_estimate=False)
+        sol.dt = factor * ts.global_estimate
+        sol.state.v[:] = 1e3 * np.random.default_rng(0).standard_normal(sol.state.v.shape)
+        e0 = 0.5 * np.sum(sol.mech.mass[:, None] * sol.state.v ** 2)
+        with np.errstate(all="ignore"):
+            sol.step(3000)
+        e = sol.energies
+        total = e.kinetic + e.internal + e.hourglass
+        grown[factor] = not (np.isfinite(total) and total < e0)
+    assert grown == {0.95: False, 1.2: True}
+
+
 def test_time_step_is_shortened_when_the_state_stiffens(plate_model):
     sol = ExplicitSolver(plate_model, [], ExplicitSettings(duration=1e-3))
     dt0 = sol.dt
@@ -142,6 +168,23 @@ def test_serial_and_parallel_kernels_give_identical_steps():
             sv.step(200)
         finally:
             numba.set_num_threads(saved)
-        states.append((sv.state.x.copy(), sv.state.d.copy(), sv.ws.f_cons.copy()))
-    for a, b in zip(*states):
+        states.append((sv.state.x.copy(), sv.state.d.copy(), sv.ws.f_cons.copy(),
+                       sv.ws.acc.copy()))
+    for a, b in zip(states[0][:3], states[1][:3]):
         assert np.array_equal(a, b)
+    # the energy sums are reductions: their order differs between the chains, not their value
+    assert np.allclose(states[0][3], states[1][3], rtol=1e-12, atol=0.0)
+
+
+def test_a_shortened_time_step_survives_a_checkpoint(tmp_path, plate_model):
+    from sphshell.checkpoint import load_checkpoint, restore, save_checkpoint
+    s = ExplicitSettings(duration=1e-4)
+    sol = ExplicitSolver(plate_model, [], s)
+    sol.step(10)
+    sol.set_time_step(0.5 * sol.dt)  # as a re-check at a stiffer state would
+    save_checkpoint(tmp_path, sol, {"case_digest": "case"})
+    data, _ = load_checkpoint(tmp_path, "case")
+    resumed = ExplicitSolver(plate_model, [], s)
+    restore(resumed, data)
+    assert resumed.dt == sol.dt and resumed.nsteps == sol.nsteps
+    assert resumed.step_count == 10

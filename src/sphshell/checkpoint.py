@@ -63,6 +63,6 @@ def restore(solver, data) -> None:
         getattr(st, name)[...] = data[name]
     solver.ws.acc[...] = data["acc"]
     solver.step_count = int(data["step_count"])
-    if "dt" in data:  # a step shortened during the run stays short
-        solver.set_time_step(float(data["dt"]))
+    if "dt" in data:  # a step shortened during the run stays short (also on a roll-back)
+        solver.set_time_step(min(float(data["dt"]), solver.dt))
     solver.refresh_forces()

@@ -25,11 +25,19 @@ safety net, not a proof: a new stiffest mode elsewhere is found only slowly; the
 balance check of :meth:`ExplicitSolver.diagnose` is the backstop).
 ``time_step = "wave_speed"`` uses the smallest of all estimates times the safety factor.
 
-Dynamic relaxation. A kinetic-damping restart sets v_{n+1/2} = 0, i.e. x_{n+1} = x_n. The
-energy that central differences conserve for a mode of frequency omega is
-1/2 m v_{n+1/2}^2 + 1/2 k u_n u_{n+1}, which can be negative when omega dt > sqrt(2); a restart
-then raises it to 1/2 k u_n^2 and the restarts pump energy into the highest modes. With
-dynamic relaxation the global limit is therefore sqrt(2)/omega_max instead of 2/omega_max.
+Damping. Central differences with damping are stable for dt <= (2/omega)(sqrt(1 + xi^2) - xi)
+(Belytschko et al., Sec. 6.3). The global estimate uses omega_max with the largest damping
+rate c_max = 2 xi omega of the model (Lanczos on the linearised artificial viscosity of Eq. 8,
+all pairs, plus the mass-proportional damping), which bounds every mode since the limit falls
+with both omega and c: for the paper's column xi = 0.02 at mu = 1.
+
+Dynamic relaxation. A kinetic-damping restart sets v_{n+1/2} = 0, i.e. x_{n+1} = x_n. For a
+mode of frequency omega the energy that central differences conserve is
+1/2 m v_{n+1/2}^2 + 1/2 k u_n u_{n+1}; over a cycle the second term averages
+1/4 k A^2 cos(theta), cos(theta) = 1 - (omega dt)^2 / 2, negative when omega dt > sqrt(2), and
+a restart at a random phase multiplies that energy by 1/(1 + cos theta) on average, more than
+1 exactly there: the restarts pump energy into the highest modes. With dynamic relaxation the
+global limit is therefore divided by sqrt(2) (sqrt(2)/omega_max undamped).
 """
 
 from __future__ import annotations
@@ -264,11 +272,13 @@ class TimeStep:
     membrane: float
     shear: float
     rotation: float
-    global_estimate: float  # 2/omega_max of the linearised model (inf if not computed)
+    global_estimate: float  # damped limit of omega_max of the linearised model, over sqrt(2)
+    #                         under dynamic relaxation (inf if not computed)
     rotary_inertia_scale: float
     safety_factor: float
     dt: float
     estimate: str = "global"  # which estimate sets dt: "global" or "wave_speed"
+    damping_ratio: float = 0.0  # xi = c_max / (2 omega_max) of the global estimate
 
     @property
     def wave_speed(self) -> float:
@@ -312,9 +322,9 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
 
     w = _generalised_scaling(mech)
     q = np.asarray(z, float).reshape(-1, 5) * w
-    eps = min(1e-7 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
+    eps = min(1e-6 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
                                                            1e-300),
-              1e-7 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
+              1e-6 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
     g = []
     for sgn in (1.0, -1.0):
         xs, ds, _ = apply_increment(x, d, None, sgn * eps * q, axes)
@@ -345,6 +355,66 @@ def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None
     lam, vec = eigsh(op, k=1, which="LA", v0=v0, tol=tol, ncv=min(5 * m.n - 1, 24))
     omega = math.sqrt(max(float(lam[0]), 0.0))
     return (omega, vec[:, 0]) if return_mode else omega
+
+
+def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
+    """M^-1/2 C M^-1/2 z for z (3n,), C the linearised artificial viscosity (Eq. 8, linear
+    term) of all pairs at the reference state: for a small velocity field v every pair
+    approaches under exactly one of v and -v, so C v = -(f_visc(s v) - f_visc(-s v)) / s."""
+    m = mech.model
+    w = (1.0 / np.sqrt(mech.mass))[:, None]
+    v = np.asarray(z3, float).reshape(-1, 3) * w
+    s = 1e-6 * mech.sound_speed / max(float(np.max(np.abs(v))), 1e-300)
+    f = []
+    for sgn in (1.0, -1.0):
+        internal_forces(mech, m.positions, m.normals, sgn * s * v, ws=ws, threads=threads)
+        f.append(ws.f_visc.copy())
+    return (-(f[0] - f[1]) / s * w).ravel()
+
+
+def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0, *,
+                  threads: int | None = None) -> tuple[float, float]:
+    """(stable step, damping ratio of the governing mode) of central differences with the
+    artificial viscosity and mass-proportional damping (module doc), from two modes: the
+    stiffest one (omega_max, ``mode`` (5n,) from :func:`max_frequency`) with its own damping
+    rate, and the most damped one (c_max by Lanczos on M^-1/2 C M^-1/2) at its Rayleigh
+    frequency, whose viscosity acts on half of its pairs at a time (a pair is damped only
+    while it approaches)."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    from .tangent import rotation_axes
+
+    m = mech.model
+    if mech.viscosity <= 0.0 or m.n < 2:
+        return damped_limit(omega_max, damping), damping / (2.0 * omega_max)
+    ws = Workspace.allocate(m.n, outputs=False)
+    zk = np.asarray(mode, float).reshape(-1, 5)[:, :3].ravel()
+    c_k = float(zk @ _viscous_product(mech, zk, ws, threads)) / float(np.sum(mode ** 2))
+    op = LinearOperator((3 * m.n, 3 * m.n), dtype=float,
+                        matvec=lambda z: _viscous_product(mech, z, ws, threads))
+    v0 = np.random.default_rng(1).standard_normal(3 * m.n)
+    lam, vec = eigsh(op, k=1, which="LA", v0=v0, tol=1e-3, ncv=min(3 * m.n - 1, 24))
+    c_max = max(float(lam[0]), 0.0)
+    zc = np.zeros((m.n, 5))
+    zc[:, :3] = vec[:, 0].reshape(-1, 3)
+    zc = zc.ravel() / np.linalg.norm(zc)
+    axes = rotation_axes(m, m.normals)
+    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
+                                                      ws, threads)), 1e-300))
+    lim_k = damped_limit(omega_max, c_k + damping)
+    lim_c = damped_limit(om_c, 0.5 * c_max + damping)
+    if lim_k <= lim_c:
+        return lim_k, (c_k + damping) / (2.0 * omega_max)
+    return lim_c, (0.5 * c_max + damping) / (2.0 * om_c)
+
+
+def damped_limit(omega: float, c: float) -> float:
+    """Stable step of central differences for a mode of frequency omega with damping rate c
+    (c = 2 xi omega): (2/omega)(sqrt(1 + xi^2) - xi) (Belytschko et al., Nonlinear Finite
+    Elements, Sec. 6.3). With omega_max and c_max of the model it bounds every mode (the limit
+    falls with both)."""
+    xi = c / (2.0 * omega)
+    return 2.0 / omega * (math.sqrt(1.0 + xi * xi) - xi)
 
 
 def current_max_frequency(mech: Mechanics, x, d, R, z, iterations: int = 3,
@@ -378,22 +448,26 @@ def wave_speed_limits(model: Model, settings: ExplicitSettings):
 
 
 def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics | None = None,
-                       global_estimate: bool = True, omega_max: float | None = None) -> TimeStep:
-    """The step of a run: the safety factor times the global estimate 2/omega_max (default)
-    or times the smallest estimate (``time_step = "wave_speed"``, or without ``mech``)."""
+                       global_estimate: bool = True, limit: tuple | None = None) -> TimeStep:
+    """The step of a run: the safety factor times the global estimate (default) or times the
+    smallest estimate (``time_step = "wave_speed"``, or without ``mech``). The global estimate
+    is the damped limit of :func:`viscous_limit` (given as ``limit`` = (step, xi), or computed),
+    over sqrt(2) under dynamic relaxation (module doc)."""
     dt_m, dt_s, dt_r, s_I = wave_speed_limits(model, settings)
-    dt_g = math.inf
-    if omega_max is not None:
-        dt_g = 2.0 / omega_max
-    elif global_estimate and mech is not None:
-        dt_g = 2.0 / max_frequency(mech, threads=settings.threads)
+    dt_g, xi = math.inf, 0.0
+    if limit is None and global_estimate and mech is not None:
+        omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True)
+        if omega > 0.0:
+            limit = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads)
+    if limit is not None:
+        dt_g, xi = limit
     g = dt_g / math.sqrt(2.0) if settings.dynamic_relaxation else dt_g
     if settings.time_step == "global" and math.isfinite(g):
         estimate, limit = "global", g
     else:
         estimate, limit = "wave_speed", min(dt_m, dt_s, dt_r, g)
-    return TimeStep(dt_m, dt_s, dt_r, dt_g, s_I, settings.safety_factor,
-                    settings.safety_factor * limit, estimate)
+    return TimeStep(dt_m, dt_s, dt_r, g, s_I, settings.safety_factor,
+                    settings.safety_factor * limit, estimate, xi)
 
 
 @dataclass
@@ -472,10 +546,23 @@ class ExplicitSolver:
                               settings.hourglass, settings.viscosity)
         self.threads = settings.threads or default_threads(model.n)
         self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
-        omega = None
+        limit = None
+        self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
         if global_estimate:
-            omega, self._mode = max_frequency(self.mech, threads=self.threads, return_mode=True)
-        self.time_step = critical_time_step(model, settings, self.mech, omega_max=omega)
+            from scipy.sparse.linalg import ArpackNoConvergence
+            try:
+                omega, self._mode = max_frequency(self.mech, threads=self.threads,
+                                                  return_mode=True)
+                if omega > 0.0:
+                    limit = viscous_limit(self.mech, omega, self._mode, settings.damping,
+                                          threads=self.threads)
+                    self._limit_ratio = min(limit[0] * omega / 2.0, 1.0)
+                else:
+                    self._mode = None
+            except ArpackNoConvergence:  # no global estimate: the wave-speed one governs
+                limit, self._mode = None, None
+        self.time_step = critical_time_step(model, settings, self.mech, global_estimate,
+                                            limit=limit)
         self.dt = self.time_step.dt
         self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
         self.step_changes: list[dict] = []  # steps shortened by the re-checks
@@ -534,7 +621,7 @@ class ExplicitSolver:
         st = self.state
         omega, self._mode = current_max_frequency(self.mech, st.x, st.d, st.R, self._mode,
                                                   iterations, self.threads)
-        limit = self.settings.safety_factor * 2.0 / max(omega, 1e-300)
+        limit = self.settings.safety_factor * self._limit_ratio * 2.0 / max(omega, 1e-300)
         if self.settings.dynamic_relaxation:
             limit /= math.sqrt(2.0)
         if self.dt <= 1.005 * limit:  # 0.5 %: well above the noise of the estimates

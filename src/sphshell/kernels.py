@@ -35,8 +35,10 @@ that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_vari
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
 started (a few microseconds each, seven per step, noticeable in small models), and a one-thread
 run compiles serial code only (the parallel chain more than doubled the cold-start compilation
-of the paper's column). The arithmetic of a particle is identical in both, so results do not
-depend on the thread count (tested bit for bit). Pair and neighbour indices are
+of the paper's column). The arithmetic of a particle is identical in both, so the state does
+not depend on the thread count (tested bit for bit); the energy sums of a step are prange
+reductions, whose order (hence last bits) does, and with them the kinetic-damping restarts of
+dynamic relaxation, which compare two kinetic energies. Pair and neighbour indices are
 converted to unsigned integers before they index an array, so that numba emits no
 negative-index wraparound code in the inner loops. In the hourglass pass the factors 2 and 1/2
 of the force and the energy are applied once per particle instead of once per pair (scaling by

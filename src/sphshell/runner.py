@@ -123,8 +123,8 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     case = built.case
     case_text = built.file.read_text(encoding="utf-8")
     digest = case_digest(case_text)
-    preload_postprocessing()
     solver = ExplicitSolver(built.model, built.conditions, built.settings)
+    preload_postprocessing()  # after the solver's set-up (its eigsh holds the GIL)
     requests = history_requests(case)
     columns = history_columns(requests)
     s = built.settings
@@ -133,6 +133,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     if resume:
         data, book = load_checkpoint(out, digest)
         restore(solver, data)
+        solver.step_changes = list(book.get("time_step_changes", []))
         _truncate_history(out / "history.csv", book["history_rows"])
     else:
         out.mkdir(parents=True, exist_ok=True)
@@ -163,6 +164,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
         row = evaluate_history(sv, requests, built.sets)
         hist.append(sv.state.t, row)
         book["history_rows"] += 1
+        book["time_step_changes"] = list(sv.step_changes)
         if sv.state.t >= book["next_field"] - 1e-12 * s.duration:
             fields.write(sv)
             book["fields"] = [list(e) for e in fields.entries]
@@ -173,6 +175,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
         if bar is not None:
             bar.set_postfix_str(f"t={sv.state.t:.4g} {columns[live]}={row[live]:.5g}",
                                 refresh=False)
+            bar.total = sv.nsteps  # a re-check may have shortened the step
             bar.update(sv.step_count - bar.n)
 
     status, failure = "completed", None
@@ -200,7 +203,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     e = solver.energies
     summary.update({
         "status": status, "steps_done": solver.step_count, "time_reached": solver.state.t,
-        "wall_time_s": wall, "time_step_changes": solver.step_changes,
+        "wall_time_s": wall, "dt_final": solver.dt, "time_step_changes": solver.step_changes,
         "energies": e.as_dict(),
         "energy_balance_error": e.relative_balance_error,
         "kinetic_to_internal_max": _ke_ratio(header, data),

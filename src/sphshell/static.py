@@ -27,11 +27,12 @@ arch: samples 9.6 mm apart around the peak, 0.45 % below it).
 
 Critical points. A limit point is where lambda passes a maximum along the path; a bifurcation
 point is where the lowest eigenvalue of K_FF changes sign while lambda keeps increasing
-(eigsh, shift-invert about 0). When the crossing lies in the first three quarters of an
-increment, the increment is undone and retried with the arc length cut to just before it (at
-most three times), so the crossing is located within the last quarter of a step and a long
-step cannot jump across a knee onto the unstable side of a path (the imperfect column's first
-step of 1.2 mm did: 68 kN). At a bifurcation the path is continued on the secondary branch
+(eigsh, shift-invert about 0). When the (linearly interpolated) crossing lies in the first three
+quarters of an arc-length increment, the increment is undone and retried with the arc length
+cut so that the crossing falls at 7/8 of it (at most three times per crossing), so that a
+long step cannot jump across a knee onto the unstable side of a path (the imperfect column's
+first step of 1.2 mm did: 68 kN) and a bifurcation is located within the last eighth of a step;
+the branch switch is scaled to the step length before the cuts. At a bifurcation the path is continued on the secondary branch
 by adding the critical mode, scaled to the current arc length, to the state (branch switching).
 """
 
@@ -371,6 +372,7 @@ class StaticSolver:
         lpf_hist = [0.0]
         switched = just_switched = False
         closing_in = 0  # step cuts towards the current zero crossing of the lowest eigenvalue
+        ds_uncut = ds
         for inc in range(1, s.max_increments + 1):
             snap = self.snapshot()
             ok, iters, step = self._increment(ds, prev)
@@ -384,25 +386,30 @@ class StaticSolver:
                     break
                 continue
             eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
-            if (eig_prev > 0 > eig and self.lpf > lpf_hist[-1] and closing_in < 3
-                    and eig_prev / (eig_prev - eig) < 0.75):
+            if (s.method != "newton" and eig_prev > 0 > eig and self.lpf > lpf_hist[-1]
+                    and closing_in < 3 and eig_prev / (eig_prev - eig) < 0.75):
                 # the lowest eigenvalue crossed zero early in the step (a long step may even
-                # land on the unstable side of a knee): go back and close in on the crossing
+                # land on the unstable side of a knee): go back and retry with the step cut
+                # so that the (linearly interpolated) crossing falls at 7/8 of it
                 self.restore(snap)
-                ds *= max(0.9 * eig_prev / (eig_prev - eig), 0.05)
+                if closing_in == 0:
+                    ds_uncut = ds  # the branch switch is scaled to the step before the cuts
+                ds *= max(eig_prev / (eig_prev - eig) / 0.875, 0.05)
                 closing_in += 1
                 continue
+            ds_switch = max(ds, ds_uncut) if closing_in else ds
             closing_in = 0
             prev = step
-            self.step_count = inc
+            res.lpf.append(self.lpf)
+            accepted = len(res.lpf)  # converged increments (retries and cut-backs not counted)
+            self.step_count = accepted
             arc = math.sqrt(self._norm2(step[0], step[1]))
             curve.append((curve[-1][0] + arc, float(response(self))))
-            res.lpf.append(self.lpf)
             res.iterations.append(iters)
             res.lowest_eigenvalue.append(eig)
             if (len(lpf_hist) >= 2 and lpf_hist[-1] > lpf_hist[-2] and self.lpf < lpf_hist[-1]
                     and not just_switched):  # (a switch drops lambda to the branch: no limit)
-                res.critical_points.append(CriticalPoint("limit", lpf_hist[-1], inc - 1))
+                res.critical_points.append(CriticalPoint("limit", lpf_hist[-1], accepted - 1))
             just_switched = False
             eig_before = eig_prev
             eig_prev = eig
@@ -413,10 +420,10 @@ class StaticSolver:
                     and self.lpf > lpf_hist[-2]):
                 # eigenvalue crosses zero while the load still rises: bifurcation
                 lam_c = lpf_hist[-2] + (self.lpf - lpf_hist[-2]) * eig_before / (eig_before - eig)
-                res.critical_points.append(CriticalPoint("bifurcation", lam_c, inc, eig_before,
-                                                         eig))
+                res.critical_points.append(CriticalPoint("bifurcation", lam_c, accepted,
+                                                         eig_before, eig))
                 if s.branch_switch and not switched and mode is not None:
-                    prev = (self._switch_branch(mode, ds), 0.0)  # go on along the mode
+                    prev = (self._switch_branch(mode, ds_switch), 0.0)  # go on along the mode
                     switched = just_switched = True
                     curve = [(0.0, float(response(self)))]  # the switch is a jump in y
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
