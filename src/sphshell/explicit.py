@@ -306,6 +306,32 @@ def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> fl
     return max(1.0, om_r2 / (2 * c_m / s) ** 2)
 
 
+LANCZOS_UP_TO = 100_000  # generalised coordinates; larger models: power iteration
+POWER_ITERATIONS = 40
+POWER_MARGIN = 1.03  # on the eigenvalue (1.5 % on omega): the Rayleigh quotient is a lower bound
+
+
+def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
+    """Largest eigenvalue and unit eigenvector of a symmetric operator: Lanczos (scipy eigsh,
+    24 basis vectors) up to LANCZOS_UP_TO unknowns; above, POWER_ITERATIONS power iterations
+    (two vectors of memory instead of 24) whose Rayleigh quotient, a lower bound, is raised by
+    POWER_MARGIN."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    z = np.random.default_rng(seed).standard_normal(dim)
+    if dim <= LANCZOS_UP_TO:
+        op = LinearOperator((dim, dim), dtype=float, matvec=matvec)
+        lam, vec = eigsh(op, k=1, which="LA", v0=z, tol=tol, ncv=min(dim - 1, 24))
+        return float(lam[0]), vec[:, 0]
+    lam = 0.0
+    for _ in range(POWER_ITERATIONS):
+        z /= np.linalg.norm(z)
+        Kz = matvec(z)
+        lam = float(z @ Kz)
+        z = Kz
+    return POWER_MARGIN * lam, z / np.linalg.norm(z)
+
+
 def _generalised_scaling(mech: Mechanics):
     """1/sqrt of the lumped mass of each of the 5 generalised coordinates, shape (n, 5)."""
     w = np.empty((mech.model.n, 5))
@@ -318,43 +344,50 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
     ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`)."""
-    from .tangent import apply_increment, generalized_forces_of
-
     w = _generalised_scaling(mech)
     q = np.asarray(z, float).reshape(-1, 5) * w
     eps = min(1e-6 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
                                                            1e-300),
               1e-6 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
-    g = []
+    theta = q[:, 3, None] * axes[:, 0] + q[:, 4, None] * axes[:, 1]  # rotation vectors
+    out = np.zeros((len(q), 5))
     for sgn in (1.0, -1.0):
-        xs, ds, _ = apply_increment(x, d, None, sgn * eps * q, axes)
-        internal_forces(mech, xs, ds, ws=ws, threads=threads)
-        g.append(generalized_forces_of(ws, axes).reshape(-1, 5))
-    return (-(g[0] - g[1]) / (2.0 * eps) * w).ravel()
+        internal_forces(mech, x + sgn * eps * q[:, :3], _rotated_directors(d, sgn * eps * theta),
+                        ws=ws, threads=threads)
+        out[:, :3] -= sgn * ws.f_cons  # generalised force -dPi/dq: f on u, tau . e_k on theta
+        out[:, 3] -= sgn * np.einsum("ij,ij->i", ws.tau, axes[:, 0])
+        out[:, 4] -= sgn * np.einsum("ij,ij->i", ws.tau, axes[:, 1])
+    out *= w / (2.0 * eps)
+    return out.ravel()
 
 
-def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None, v0=None,
-                  tol: float = 1e-4, return_mode: bool = False):
+def _rotated_directors(d, theta):
+    """d rotated by the rotation vectors theta (n, 3) (Rodrigues on vectors, no matrices)."""
+    th = np.sqrt(np.einsum("ij,ij->i", theta, theta))[:, None]
+    small = th < 1e-12
+    k = np.where(small, 0.0, theta / np.where(small, 1.0, th))
+    kxd = np.cross(k, d)
+    return (d * np.cos(th) + kxd * np.sin(th)
+            + k * (np.einsum("ij,ij->i", k, d)[:, None] * (1.0 - np.cos(th))))
+
+
+def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None,
+                  tol: float = 1e-4, return_mode: bool = False, ws: Workspace | None = None):
     """omega_max of the linearised free model at (x, d) (default: the reference state): the
     square root of the largest eigenvalue of M^-1/2 K M^-1/2 (Lanczos, scipy eigsh), K v by
     central differences of the internal force. With return_mode, also the unit eigenvector
     (5n,) in mass-scaled generalised coordinates (a start vector for later checks)."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
-
     from .tangent import rotation_axes
 
     m = mech.model
     x = m.positions if x is None else x
     d = m.normals if d is None else d
     axes = rotation_axes(m, d)
-    ws = Workspace.allocate(m.n, outputs=False)
-    op = LinearOperator((5 * m.n, 5 * m.n), dtype=float,
-                        matvec=lambda z: stiffness_product(mech, x, d, axes, z, ws, threads))
-    if v0 is None:
-        v0 = np.random.default_rng(0).standard_normal(5 * m.n)
-    lam, vec = eigsh(op, k=1, which="LA", v0=v0, tol=tol, ncv=min(5 * m.n - 1, 24))
-    omega = math.sqrt(max(float(lam[0]), 0.0))
-    return (omega, vec[:, 0]) if return_mode else omega
+    ws = ws or Workspace.allocate(m.n, outputs=False)
+    lam, vec = _top_eigenpair(lambda z: stiffness_product(mech, x, d, axes, z, ws, threads),
+                              5 * m.n, 0, tol)
+    omega = math.sqrt(max(lam, 0.0))
+    return (omega, vec) if return_mode else omega
 
 
 def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
@@ -373,30 +406,27 @@ def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
 
 
 def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0, *,
-                  threads: int | None = None) -> tuple[float, float]:
+                  threads: int | None = None, ws: Workspace | None = None
+                  ) -> tuple[float, float]:
     """(stable step, damping ratio of the governing mode) of central differences with the
     artificial viscosity and mass-proportional damping (module doc), from two modes: the
     stiffest one (omega_max, ``mode`` (5n,) from :func:`max_frequency`) with its own damping
     rate, and the most damped one (c_max by Lanczos on M^-1/2 C M^-1/2) at its Rayleigh
     frequency, whose viscosity acts on half of its pairs at a time (a pair is damped only
     while it approaches)."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
-
     from .tangent import rotation_axes
 
     m = mech.model
     if mech.viscosity <= 0.0 or m.n < 2:
         return damped_limit(omega_max, damping), damping / (2.0 * omega_max)
-    ws = Workspace.allocate(m.n, outputs=False)
+    ws = ws or Workspace.allocate(m.n, outputs=False)
     zk = np.asarray(mode, float).reshape(-1, 5)[:, :3].ravel()
     c_k = float(zk @ _viscous_product(mech, zk, ws, threads)) / float(np.sum(mode ** 2))
-    op = LinearOperator((3 * m.n, 3 * m.n), dtype=float,
-                        matvec=lambda z: _viscous_product(mech, z, ws, threads))
-    v0 = np.random.default_rng(1).standard_normal(3 * m.n)
-    lam, vec = eigsh(op, k=1, which="LA", v0=v0, tol=1e-3, ncv=min(3 * m.n - 1, 24))
-    c_max = max(float(lam[0]), 0.0)
+    lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
+                              1e-3)
+    c_max = max(lam, 0.0)
     zc = np.zeros((m.n, 5))
-    zc[:, :3] = vec[:, 0].reshape(-1, 3)
+    zc[:, :3] = vec.reshape(-1, 3)
     zc = zc.ravel() / np.linalg.norm(zc)
     axes = rotation_axes(m, m.normals)
     om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
@@ -418,13 +448,14 @@ def damped_limit(omega: float, c: float) -> float:
 
 
 def current_max_frequency(mech: Mechanics, x, d, R, z, iterations: int = 3,
-                          threads: int | None = None):
+                          threads: int | None = None, ws: Workspace | None = None):
     """(omega, z'): a lower bound on omega_max of the current state by a few power iterations
-    from the mode z of an earlier state (the Rayleigh quotient of the last iterate)."""
+    from the mode z of an earlier state (the Rayleigh quotient of the last iterate). ws, if
+    given, is overwritten (scratch)."""
     from .tangent import rotation_axes
 
     axes = rotation_axes(mech.model, d, R)
-    ws = Workspace.allocate(mech.model.n, outputs=False)
+    ws = ws or Workspace.allocate(mech.model.n, outputs=False)
     lam = 0.0
     for _ in range(iterations):
         z = z / np.linalg.norm(z)
@@ -546,16 +577,17 @@ class ExplicitSolver:
                               settings.hourglass, settings.viscosity)
         self.threads = settings.threads or default_threads(model.n)
         self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
+        self.ws = Workspace.allocate(model.n, outputs=False)  # also the estimates' scratch
         limit = None
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
         if global_estimate:
             from scipy.sparse.linalg import ArpackNoConvergence
             try:
                 omega, self._mode = max_frequency(self.mech, threads=self.threads,
-                                                  return_mode=True)
+                                                  return_mode=True, ws=self.ws)
                 if omega > 0.0:
                     limit = viscous_limit(self.mech, omega, self._mode, settings.damping,
-                                          threads=self.threads)
+                                          threads=self.threads, ws=self.ws)
                     self._limit_ratio = min(limit[0] * omega / 2.0, 1.0)
                 else:
                     self._mode = None
@@ -567,7 +599,6 @@ class ExplicitSolver:
         self.nsteps = int(math.ceil(settings.duration / self.dt - 1e-9))
         self.step_changes: list[dict] = []  # steps shortened by the re-checks
         self.state = State.reference(model)
-        self.ws = Workspace.allocate(model.n, outputs=False)
         self.step_count = 0
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
                         threads=self.threads)
@@ -620,7 +651,8 @@ class ExplicitSolver:
             return False
         st = self.state
         omega, self._mode = current_max_frequency(self.mech, st.x, st.d, st.R, self._mode,
-                                                  iterations, self.threads)
+                                                  iterations, self.threads, ws=self.ws)
+        self.refresh_forces()  # the workspace was the scratch: the step loop needs its forces
         limit = self.settings.safety_factor * self._limit_ratio * 2.0 / max(omega, 1e-300)
         if self.settings.dynamic_relaxation:
             limit /= math.sqrt(2.0)
