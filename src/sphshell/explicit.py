@@ -344,6 +344,8 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
     ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`)."""
+    from .tangent import generalized_forces_of
+
     w = _generalised_scaling(mech)
     q = np.asarray(z, float).reshape(-1, 5) * w
     eps = min(1e-6 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
@@ -354,9 +356,7 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     for sgn in (1.0, -1.0):
         internal_forces(mech, x + sgn * eps * q[:, :3], _rotated_directors(d, sgn * eps * theta),
                         ws=ws, threads=threads)
-        out[:, :3] -= sgn * ws.f_cons  # generalised force -dPi/dq: f on u, tau . e_k on theta
-        out[:, 3] -= sgn * np.einsum("ij,ij->i", ws.tau, axes[:, 0])
-        out[:, 4] -= sgn * np.einsum("ij,ij->i", ws.tau, axes[:, 1])
+        out -= sgn * generalized_forces_of(ws, axes).reshape(-1, 5)  # -dPi/dq
     out *= w / (2.0 * eps)
     return out.ravel()
 
