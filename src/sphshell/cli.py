@@ -67,7 +67,8 @@ def cmd_check(args) -> int:
           f"max {s['neighbours_max']}")
     print(f"  time step            {s['dt']:.4g} (safety {s['safety_factor']}, governed by "
           f"{s['dt_governing']}: membrane {s['dt_membrane']:.3g}, shear {s['dt_shear']:.3g}, "
-          f"rotation {s['dt_rotation']:.3g}, global {s['dt_global']:.3g})")
+          f"rotation {s['dt_rotation']:.3g}, global {s['dt_global']:.3g} with damping ratio "
+          f"{s['dt_damping_ratio']:.2g})")
     print(f"  steps                {s['steps']}")
     print(f"  memory               {s['memory_bytes'] / 1e6:.1f} MB")
     print(f"  run time estimate    {s['run_time_estimate_s']:.0f} s on {s['threads']} thread(s)")

@@ -44,7 +44,8 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
         "neighbours_mean": float(counts.mean()), "neighbours_max": int(counts.max()),
         "dt": ts.dt, "dt_governing": ts.governing, "dt_membrane": ts.membrane,
         "dt_shear": ts.shear, "dt_rotation": ts.rotation,
-        "dt_global": ts.global_estimate, "safety_factor": ts.safety_factor,
+        "dt_global": ts.global_estimate, "dt_damping_ratio": ts.damping_ratio,
+        "safety_factor": ts.safety_factor,
         "rotary_inertia_scale": ts.rotary_inertia_scale, "steps": solver.nsteps,
         "threads": solver.threads, "memory_bytes": int(nbytes),
         # ~65 ns per particle-neighbour pair and step at small N on one core (benchmarks/)
