@@ -60,17 +60,23 @@ def test_imperfection_from_a_buckling_mode(buckle_dir, tmp_path):
     assert np.max(np.abs(built.model.positions[:, 2])) == pytest.approx(0.3, rel=1e-6)
 
 
-def test_static_column_path_against_the_elastica(tmp_path):
+def _static_column(tmp_path, name, static_table):
+    """The example column run statically with the given [static] table: (summary, end
+    shortening, axial force) of the converged increments."""
     try:
-        path = _variant(tmp_path, COLUMN, "column_static", 'analysis = "static"',
-                        "[static]\nlpf_max = 0.25\ninitial_increment = 0.002")
+        path = _variant(tmp_path, COLUMN, name, 'analysis = "static"', static_table)
         s = run_analysis(build_case(load_case(path), path), tmp_path / "out", progress=False)
     finally:
         path.unlink()
-    assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(0.25)
     d = np.loadtxt(tmp_path / "out" / "history.csv", delimiter=",", skiprows=1)
     header = (tmp_path / "out" / "history.csv").read_text().splitlines()[0].split(",")
-    D, P = d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
+    return s, d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
+
+
+def test_static_column_path_against_the_elastica(tmp_path):
+    s, D, P = _static_column(tmp_path, "column_static",
+                             "[static]\nlpf_max = 0.25\ninitial_increment = 0.002")
+    assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(0.25)
     sel = D > 2.0
     ref = 21589.8 * clamped_elastica_load_ratio(D[sel] / 200.0)
     # 50 x 5 with the case's L/1000 imperfection: -3.6 % at 2 mm (about 1.6 % of it is the
@@ -82,16 +88,8 @@ def test_a_long_first_step_does_not_jump_across_the_knee(tmp_path):
     """The case's default first increment (1.2 mm) is three times the shortening at the knee
     (0.41 mm): it used to converge on the unstable side (68 kN, a negative eigenvalue), record
     a spurious bifurcation and switch back. The step is now cut to the eigenvalue's crossing."""
-    try:
-        path = _variant(tmp_path, COLUMN, "column_static_knee", 'analysis = "static"',
-                        "[static]\nlpf_max = 0.1")
-        s = run_analysis(build_case(load_case(path), path), tmp_path / "out", progress=False)
-    finally:
-        path.unlink()
+    s, D, P = _static_column(tmp_path, "column_static_knee", "[static]\nlpf_max = 0.1")
     assert s["status"] == "completed"
-    d = np.loadtxt(tmp_path / "out" / "history.csv", delimiter=",", skiprows=1)
-    header = (tmp_path / "out" / "history.csv").read_text().splitlines()[0].split(",")
-    D, P = d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
     assert np.all(np.diff(D) > 0)  # one path, forward
     assert P.max() < 1.02 * 21589.8  # no state beyond the knee on the unstable side
     assert not any(c["kind"] == "bifurcation" for c in s["critical_points"])
