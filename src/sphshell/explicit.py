@@ -26,10 +26,14 @@ balance check of :meth:`ExplicitSolver.diagnose` is the backstop).
 ``time_step = "wave_speed"`` uses the smallest of all estimates times the safety factor.
 
 Damping. Central differences with damping are stable for dt <= (2/omega)(sqrt(1 + xi^2) - xi)
-(Belytschko et al., Sec. 6.3). The global estimate uses omega_max with the largest damping
-rate c_max = 2 xi omega of the model (Lanczos on the linearised artificial viscosity of Eq. 8,
-all pairs, plus the mass-proportional damping), which bounds every mode since the limit falls
-with both omega and c: for the paper's column xi = 0.02 at mu = 1.
+(Belytschko et al., Sec. 6.3). The global estimate takes the smaller of this limit for two
+modes (:func:`viscous_limit`): the stiffest one (omega_max) with its own damping rate, and the
+most damped one (the largest eigenvalue c_max of the linearised artificial viscosity of Eq. 8,
+all pairs, by the same eigensolver) at its Rayleigh frequency with half of c_max, since a
+pair is damped only while it approaches; the mass-proportional damping is added to both. For
+the paper's column the stiffest mode governs at mu = 1 and 2, the most damped one at mu = 4
+(0.66 x 2/omega_max); on a free strip the limit is sharp to 10 % for mu = 1, 2, 4 (tested).
+Pairing omega_max with the full c_max instead would bound every mode but is 2x too short.
 
 Dynamic relaxation. A kinetic-damping restart sets v_{n+1/2} = 0, i.e. x_{n+1} = x_n. For a
 mode of frequency omega the energy that central differences conserve is
@@ -323,13 +327,20 @@ def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
         op = LinearOperator((dim, dim), dtype=float, matvec=matvec)
         lam, vec = eigsh(op, k=1, which="LA", v0=z, tol=tol, ncv=min(dim - 1, 24))
         return float(lam[0]), vec[:, 0]
+    lam, z = power_iterations(matvec, z, POWER_ITERATIONS)
+    return POWER_MARGIN * lam, z
+
+
+def power_iterations(matvec, z, iterations: int):
+    """(Rayleigh quotient of the last iterate, a lower bound on the largest eigenvalue, and the
+    unit next iterate) of a few power iterations of a symmetric operator from z."""
     lam = 0.0
-    for _ in range(POWER_ITERATIONS):
-        z /= np.linalg.norm(z)
+    for _ in range(iterations):
+        z = z / np.linalg.norm(z)
         Kz = matvec(z)
         lam = float(z @ Kz)
         z = Kz
-    return POWER_MARGIN * lam, z / np.linalg.norm(z)
+    return lam, z / np.linalg.norm(z)
 
 
 def _generalised_scaling(mech: Mechanics):
@@ -344,14 +355,14 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
     ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`)."""
-    from .tangent import generalized_forces_of
+    from .tangent import generalized_forces_of, rotation_vectors
 
     w = _generalised_scaling(mech)
     q = np.asarray(z, float).reshape(-1, 5) * w
     eps = min(1e-6 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
                                                            1e-300),
               1e-6 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
-    theta = q[:, 3, None] * axes[:, 0] + q[:, 4, None] * axes[:, 1]  # rotation vectors
+    theta = rotation_vectors(q, axes)
     out = np.zeros((len(q), 5))
     for sgn in (1.0, -1.0):
         internal_forces(mech, x + sgn * eps * q[:, :3], _rotated_directors(d, sgn * eps * theta),
@@ -441,8 +452,7 @@ def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0,
 def damped_limit(omega: float, c: float) -> float:
     """Stable step of central differences for a mode of frequency omega with damping rate c
     (c = 2 xi omega): (2/omega)(sqrt(1 + xi^2) - xi) (Belytschko et al., Nonlinear Finite
-    Elements, Sec. 6.3). With omega_max and c_max of the model it bounds every mode (the limit
-    falls with both)."""
+    Elements, Sec. 6.3); it falls with both omega and c."""
     xi = c / (2.0 * omega)
     return 2.0 / omega * (math.sqrt(1.0 + xi * xi) - xi)
 
@@ -456,13 +466,9 @@ def current_max_frequency(mech: Mechanics, x, d, R, z, iterations: int = 3,
 
     axes = rotation_axes(mech.model, d, R)
     ws = ws or Workspace.allocate(mech.model.n, outputs=False)
-    lam = 0.0
-    for _ in range(iterations):
-        z = z / np.linalg.norm(z)
-        Kz = stiffness_product(mech, x, d, axes, z, ws, threads)
-        lam = float(z @ Kz)
-        z = Kz
-    return math.sqrt(max(lam, 0.0)), z / np.linalg.norm(z)
+    lam, z = power_iterations(lambda y: stiffness_product(mech, x, d, axes, y, ws, threads), z,
+                              iterations)
+    return math.sqrt(max(lam, 0.0)), z
 
 
 def wave_speed_limits(model: Model, settings: ExplicitSettings):
@@ -478,6 +484,23 @@ def wave_speed_limits(model: Model, settings: ExplicitSettings):
     return s / c_m, s / c_s, 2.0 / om_r, s_I
 
 
+def global_limit(mech: Mechanics, settings: ExplicitSettings, ws: Workspace | None = None):
+    """(limit, xi, omega_max, mode) of the global estimate (module doc) before the safety
+    factor and the dynamic-relaxation factor; None when the eigensolver finds no positive
+    omega_max or does not converge (then the wave-speed estimates govern)."""
+    from scipy.sparse.linalg import ArpackNoConvergence
+
+    try:
+        omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True, ws=ws)
+        if not omega > 0.0:
+            return None
+        limit, xi = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads,
+                                  ws=ws)
+    except ArpackNoConvergence:
+        return None
+    return limit, xi, omega, mode
+
+
 def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics | None = None,
                        global_estimate: bool = True, limit: tuple | None = None) -> TimeStep:
     """The step of a run: the safety factor times the global estimate (default) or times the
@@ -487,9 +510,8 @@ def critical_time_step(model: Model, settings: ExplicitSettings, mech: Mechanics
     dt_m, dt_s, dt_r, s_I = wave_speed_limits(model, settings)
     dt_g, xi = math.inf, 0.0
     if limit is None and global_estimate and mech is not None:
-        omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True)
-        if omega > 0.0:
-            limit = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads)
+        found = global_limit(mech, settings)
+        limit = None if found is None else found[:2]
     if limit is not None:
         dt_g, xi = limit
     g = dt_g / math.sqrt(2.0) if settings.dynamic_relaxation else dt_g
@@ -580,19 +602,11 @@ class ExplicitSolver:
         self.ws = Workspace.allocate(model.n, outputs=False)  # also the estimates' scratch
         limit = None
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
-        if global_estimate:
-            from scipy.sparse.linalg import ArpackNoConvergence
-            try:
-                omega, self._mode = max_frequency(self.mech, threads=self.threads,
-                                                  return_mode=True, ws=self.ws)
-                if omega > 0.0:
-                    limit = viscous_limit(self.mech, omega, self._mode, settings.damping,
-                                          threads=self.threads, ws=self.ws)
-                    self._limit_ratio = min(limit[0] * omega / 2.0, 1.0)
-                else:
-                    self._mode = None
-            except ArpackNoConvergence:  # no global estimate: the wave-speed one governs
-                limit, self._mode = None, None
+        found = global_limit(self.mech, settings, self.ws) if global_estimate else None
+        if found is not None:
+            limit_dt, xi, omega, self._mode = found
+            limit = (limit_dt, xi)
+            self._limit_ratio = min(limit_dt * omega / 2.0, 1.0)
         self.time_step = critical_time_step(model, settings, self.mech, global_estimate,
                                             limit=limit)
         self.dt = self.time_step.dt
