@@ -32,8 +32,9 @@ quarters of an arc-length increment, the increment is undone and retried with th
 cut so that the crossing falls at 7/8 of it (at most three times per crossing), so that a
 long step cannot jump across a knee onto the unstable side of a path (the imperfect column's
 first step of 1.2 mm did: 68 kN) and a bifurcation is located within the last eighth of a step;
-the branch switch is scaled to the step length before the cuts. At a bifurcation the path is continued on the secondary branch
-by adding the critical mode, scaled to the current arc length, to the state (branch switching).
+the branch switch is scaled to the step length before the cuts. At a bifurcation the path is
+continued on the secondary branch by adding the critical mode, scaled to that arc length, to
+the state (branch switching).
 """
 
 from __future__ import annotations
