@@ -1,19 +1,24 @@
 """Linear buckling (sphshell.buckling) with the exact tangent.
 
 (a) The clamped Euler column of sphshell.cases (flat, 50 x 5): the dense finite-difference
-    check examples/column_linear_buckling.py gives 21310.7 N (hourglass 0.05).
+    check examples/column_linear_buckling.py gives 21526.3 N (hourglass 0.05; -0.29 % against
+    4 pi^2 EI/L^2; 21310.7 N, -1.29 %, with the Eq. 4-5 weights, before the integration
+    correction of sphshell.model).
 (b) A simply supported square plate under uniaxial compression (a = b = 100, t = 1) against
     sigma_cr = 4 pi^2 D / (b^2 t) (Timoshenko & Gere). Simply supported: u_z = 0 on every edge,
     rotations free. The issue's target is 1 %; measured errors (first factor, default model:
-    gradient order 1, h = 1.3 spacing, hourglass 0.05):
-        21 x 21: -1.05 %  31 x 31: -3.25 %  41 x 41: -2.99 %  51 x 51: -2.59 %
-    (second factor: k = 6.08 vs 6.25 at 31 x 31; with h = 1.5 spacing the errors were +2.7,
-    -2.9, -3.2, -2.9 %). The discrete plate
+    gradient order 1 with the integration correction, h = 1.3 spacing, hourglass 0.05):
+        21 x 21: -2.61 %  31 x 31: -3.73 %  41 x 41: -3.29 %
+    (second factor: k = 6.05 vs 6.25 at 31 x 31). Without the integration correction (the
+    Eq. 4-5 weights): -1.05, -3.25, -2.99 % (51 x 51: -2.59 %). The correction makes the
+    pre-buckling stress exactly uniform (displacement and force control now agree), but not
+    the bending, whose softness is a different defect. The discrete plate
     is too soft in bending by about as much: the static centre deflection of the same plate
     under uniform pressure is +4.1 % (31), +3.8 % (41), +2.8 % (61) off Kirchhoff; the
     kernel-truncated boundary particles (first-order gradients within 3 spacings of the
     edges) are the main cause: with the quadratic-consistent gradient (gradient_order=2)
-    the buckling error is +0.34 % (21), -0.78 % (31), -0.84 % (41). The result also depends
+    the buckling error is +0.58 % (21), -0.01 % (31) (without the integration correction
+    +0.34 %, -0.78 %, and -0.84 % at 41). The result also depends
     on the hourglass coefficient (31 x 31, order 1: -5.7 % at 0.01, +0.4 % at 0.1), so a
     tuned coefficient is not evidence of accuracy; the tests use the default.
 """
@@ -30,7 +35,7 @@ from sphshell.geometry import rectangular_plate
 from sphshell.model import model_from_geometry
 from sphshell.verification import euler_critical_load_clamped, plate_buckling_stress
 
-EXAMPLE_LOADS = (21310.7, 43034.5, 45122.4)  # examples/column_linear_buckling.py, defaults
+EXAMPLE_LOADS = (21526.3, 43432.0, 47229.4)  # examples/column_linear_buckling.py, defaults
 
 
 @pytest.fixture(scope="module")
@@ -48,10 +53,10 @@ def test_column_matches_dense_fd_example(column):
     x1 = sv.model.sets["x1"]
     r = linear_buckling(sv.mech, sv.boundary, k=3)  # the case's -60 mm shortening as reference
     P = -r.loads(x1)[:, 0]  # compression positive
-    assert P[0] == pytest.approx(EXAMPLE_LOADS[0], rel=1e-4)  # measured -4.5e-5
+    assert P[0] == pytest.approx(EXAMPLE_LOADS[0], rel=1e-4)
     assert P[1:] == pytest.approx(EXAMPLE_LOADS[1:], rel=1e-4)
     assert P[0] / euler_critical_load_clamped(STEEL.E, 10 * 5 ** 3 / 12, 200.0) - 1 == \
-        pytest.approx(-0.0129, abs=5e-4)
+        pytest.approx(-0.0029, abs=5e-4)
     # first mode: symmetric out-of-plane bow, clamped ends
     w = r.displacements[0, :, 2]
     X = sv.model.positions
@@ -128,13 +133,13 @@ def _plate_sigma(N, gradient_order=1, control="displacement"):
 SIGMA_CR = plate_buckling_stress(4.0, STEEL.E, STEEL.nu, 1.0, 100.0)
 
 
-@pytest.mark.parametrize("N, measured", [(21, -0.0105), (31, -0.0325)])
+@pytest.mark.parametrize("N, measured", [(21, -0.0261), (31, -0.0373)])
 def test_plate_buckling_default_model(N, measured):
     sig, r, m, edges = _plate_sigma(N)
     err = sig[0] / SIGMA_CR - 1
     # what the default model reaches (the 1 % target is not met, see the module docstring)
     assert err == pytest.approx(measured, abs=1e-3)
-    assert abs(err) < 0.035
+    assert abs(err) < 0.04
     # mode (1, 1): one half-wave each way, out of plane only
     w = r.displacements[0, :, 2]
     inner = np.setdiff1d(np.arange(m.n), edges)
@@ -146,7 +151,8 @@ def test_plate_buckling_default_model(N, measured):
 
 def test_plate_buckling_force_control():
     sig, r, m, edges = _plate_sigma(21, control="force")
-    assert sig[0] / SIGMA_CR - 1 == pytest.approx(-0.0087, abs=1e-3)  # displacement: -1.05 %
+    # the same as under displacement control: the pre-buckling stress is uniform either way
+    assert sig[0] / SIGMA_CR - 1 == pytest.approx(-0.0261, abs=1e-3)
     # the same reference load given as an array instead of Force conditions
     g = rectangular_plate(100.0, 100.0, 21, 21).sets
     conds = [Support(edges, ("uz",)), Support([g["x0"][10]], ("ux", "uy")),
@@ -163,11 +169,11 @@ def test_plate_buckling_force_control():
 def test_plate_buckling_quadratic_gradients_within_one_percent():
     sig, *_ = _plate_sigma(31, gradient_order=2)
     err = sig[0] / SIGMA_CR - 1
-    assert abs(err) < 0.01  # measured -0.78 %
+    assert abs(err) < 0.01  # measured -0.01 %
 
 
-@pytest.mark.xfail(strict=True, reason="default model (gradient order 1) is -3.25 % at 31 x 31 "
-                   "and -2.99 % at 41 x 41: boundary particles soften the plate in bending")
+@pytest.mark.xfail(strict=True, reason="default model (gradient order 1) is -3.73 % at 31 x 31 "
+                   "and -3.29 % at 41 x 41: boundary particles soften the plate in bending")
 def test_plate_buckling_default_model_meets_target():
     sig, *_ = _plate_sigma(31)
     assert abs(sig[0] / SIGMA_CR - 1) < 0.01

@@ -9,6 +9,9 @@ from sphshell.geometry import rectangular_plate
 from sphshell.model import model_from_geometry
 
 
+GAMMA_BOUND = 0.5  # max |gamma| / (h / R) of the rolled strip, see below
+
+
 def _mech(model, hourglass=0.05):
     return Mechanics(model, model.mass, model.rotary_inertia, hourglass, 0.0)
 
@@ -44,18 +47,24 @@ def test_uniform_stretch_gives_exact_membrane_resultant(plate_model):
     assert np.sum(ws.e_hg) < 1e-12 * np.sum(ws.energy)
 
 
-@pytest.mark.parametrize("order", [1, 2])
-def test_pure_bending_of_a_strip_gives_exact_moment(steel, order):
+@pytest.mark.parametrize("order, integration", [(1, False), (1, True), (2, True)])
+def test_pure_bending_of_a_strip_gives_exact_moment(steel, order, integration):
     """Roll a flat strip onto a cylinder of radius R (cylindrical bending, kappa22 = 0).
 
     The moments are exact at every particle with both gradient orders; the transverse shear
     is exact everywhere with quadratic-consistent gradients, but only away from the boundary
     (beyond the kernel support) with the linear (Randles-Libersky) correction, whose one-sided
-    gradient of the curved mid-surface is first-order accurate there.
+    gradient of the curved mid-surface is first-order accurate there. The integration
+    correction keeps linear (order 1) or quadratic (order 2) exactness but changes the weights
+    of the particles within two kernel radii of the boundary, where the symmetric stencils
+    of order 1 were exact for the quadratic field: there the shear strain is first order, of
+    the size it has at the boundary particles anyway (max |gamma| 0.474 h / R with the
+    correction, 0.480 h / R without, both at the boundary).
     """
     g = rectangular_plate(40.0, 10.0, 41, 11)
     t = 1.0
-    m = model_from_geometry(g, t, steel, gradient_order=order)
+    m = model_from_geometry(g, t, steel, gradient_order=order,
+                            integration_correction=integration)
     R = 500.0
     X = m.positions
     phi = X[:, 0] / R
@@ -70,9 +79,13 @@ def test_pure_bending_of_a_strip_gives_exact_moment(steel, order):
     r = 2 * m.h.max()
     inner = (X[:, 0] > r) & (X[:, 0] < 40 - r) & (X[:, 1] > r) & (X[:, 1] < 10 - r)
     check = np.ones(m.n, bool) if order == 2 else inner
+    if order == 1 and integration:
+        gamma = ws.resultants[:, 6:] / (steel.shear_factor * steel.G * t)
+        assert np.max(np.abs(gamma)) < GAMMA_BOUND * m.h.max() / R
+        check = np.zeros(m.n, bool)
     assert np.allclose(ws.resultants[check, 6:], 0.0, atol=1e-3 * D / R)
     # inextensional up to the O(h^2/R^2) interpolation error of the circular arc
-    assert np.max(np.abs(ws.strains[check, :3])) < 1e-5
+    assert np.max(np.abs(ws.strains[check | (order == 1 and integration), :3])) < 1e-5
 
 
 def test_forces_are_the_derivative_of_the_energy(panel_model):

@@ -328,10 +328,11 @@ def build_case(case: Case, file) -> BuiltCase:
     g = apply_imperfections(case, g, file)
     mat = ElasticMaterial(case.material.E, case.material.nu, case.material.rho,
                           case.material.shear_factor)
+    disc = case.discretisation
     try:
-        model = model_from_geometry(g, case.section.thickness, mat,
-                                    h_factor=case.discretisation.h_factor,
-                                    gradient_order=case.discretisation.gradient_order,
+        model = model_from_geometry(g, case.section.thickness, mat, h_factor=disc.h_factor,
+                                    gradient_order=disc.gradient_order,
+                                    integration_correction=disc.integration_correction,
                                     source=str(file))
     except ModelError as exc:
         raise CaseError(file, "geometry", str(exc).split(": ", 1)[-1]) from None

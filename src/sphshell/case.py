@@ -112,6 +112,8 @@ class Material(Strict):
 class Discretisation(Strict):
     h_factor: Annotated[float, Field(gt=0.5, le=4.0)] = 1.3
     gradient_order: Literal[1, 2] = 1
+    # gradient weights that pass the patch test (integration constraint); false: Eqs. (4)-(5)
+    integration_correction: bool = True
 
 
 # ---------------------------------------------------------------------------- sets

@@ -9,6 +9,9 @@ Everything here is computed once, in the reference configuration (total Lagrangi
 * the corrected (Randles-Libersky) gradient weights of Eqs. (4)-(5) in the tangent plane of each
   particle: grad f_a = sum_b (f_b - f_a) G_ab, exact for fields linear in the tangent-plane
   coordinates, at boundary particles too;
+* made, by the smallest change that keeps that exactness, to satisfy the integration
+  constraint (discrete divergence theorem) of Galerkin meshfree methods as well, so that a
+  uniform stress is in equilibrium (patch test; :func:`integration_consistent_weights`);
 * the reference covariant basis A_alpha = grad X, the gradient of the normal D_alpha = grad N
   (not stored: the set-up derives the metric, curvature and shear terms from them, and
   :attr:`Model.basis_ref`, :attr:`Model.normal_grad_ref` recompute them on demand), and the
@@ -30,6 +33,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
 
 from .geometry import SurfaceGeometry
 from .kernel import cubic_spline_array, cubic_spline_derivative_array
@@ -38,6 +43,9 @@ from .neighbours import NeighbourList, find_neighbours
 
 DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
+INTEGRATION_TOLERANCE = 1e-10  # |R_b - B_b| / spacing_b below which a particle needs no correction
+FLAT_LIMIT = 1e-2  # largest h |grad N| of a model whose weights get the integration correction
+DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
@@ -247,6 +255,147 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     return G, eig
 
 
+def boundary_vectors(positions, normals, cells) -> np.ndarray:
+    """Discrete boundary integral B_b = sum over the boundary edges at b of (l/2) nu (n, 3).
+
+    nu is the outward unit normal of the edge in the surface (perpendicular to the edge and to
+    the mean normal of its end particles) and l its length: the trapezoidal rule for the
+    integral of phi_b nu over the boundary with phi_b linear along the edges, which is exact
+    for the linear fields the gradient weights reproduce. Boundary edges are the cell edges
+    used by one cell only; cells are (type, connectivity) blocks of triangles or quads.
+    """
+    X = np.asarray(positions, float)
+    rows = []
+    for _, c in cells:
+        c = np.asarray(c)
+        if c.ndim != 2 or c.shape[1] < 3:
+            continue
+        k = c.shape[1]
+        for i in range(k):  # edge (c_i, c_i+1) and a third node of the cell, inside
+            rows.append(np.stack([c[:, i], c[:, (i + 1) % k], c[:, (i + 2) % k]], axis=1))
+    B = np.zeros_like(X)
+    if not rows:
+        return B
+    E = np.concatenate(rows).astype(np.int64)
+    _, inverse, counts = np.unique(np.sort(E[:, :2], axis=1), axis=0, return_inverse=True,
+                                   return_counts=True)
+    E = E[counts[inverse.ravel()] == 1]
+    i, j, k = E[:, 0], E[:, 1], E[:, 2]
+    edge = X[j] - X[i]
+    nu = np.cross(edge, normals[i] + normals[j])  # in the surface, across the edge
+    nu *= np.where(np.einsum("pk,pk->p", nu, X[k] - X[i]) > 0, -1.0, 1.0)[:, None]  # outward
+    nu *= (0.5 * np.linalg.norm(edge, axis=1) / np.maximum(np.linalg.norm(nu, axis=1),
+                                                           1e-300))[:, None]
+    np.add.at(B, i, nu)
+    np.add.at(B, j, nu)
+    return B
+
+
+def _nearly_flat(X, N, G, h, nb) -> bool:
+    """True where the integration constraint is well posed: max_a h_a |grad N|_a <= FLAT_LIMIT.
+
+    In each tangent plane the constraint is exact for plane particle sets; on curved ones the
+    tangent planes of a particle's neighbours differ by h kappa and the constraints become
+    nearly dependent and slightly inconsistent: on the semicircular arch (h kappa = 0.075) the
+    corrected limit load moved by 1.4 % with the regularisation of the solve, so curved shells
+    keep the Eq. (4)-(5) weights (the column with its L/1000 imperfection, h kappa ~ 1e-3,
+    gives the same buckling load to 1e-9 for regularisations 1e-12 to 1e-8).
+    """
+    _, grad_N, _ = reference_gradients(X, N, G, nb)
+    return float(np.max(h * np.sqrt(np.sum(grad_N ** 2, axis=(1, 2))))) <= FLAT_LIMIT
+
+
+def integration_consistent_weights(positions, frames, areas, spacing, h, nb: NeighbourList,
+                                   G, B, order: int = 1, tol: float = INTEGRATION_TOLERANCE):
+    """Gradient weights that also satisfy the discrete divergence theorem (patch test).
+
+    Corrected weights reproduce linear fields (Eqs. 4-5), but the energy-based forces
+    f_b = -sum_a A_a P_a dF_a/dx_b only vanish for a uniform stress P if, for every particle b,
+        R_b = sum_a A_a G_ab - A_b sum_c G_bc = B_b   (B_b: :func:`boundary_vectors`, 0 inside),
+    the integration constraint of Galerkin meshfree methods (Chen, Wu, Yoon & You, IJNME 2001;
+    Chen, Hillman & Rueter, IJNME 2013). Near boundaries and in irregular particle sets the
+    Randles-Libersky weights miss it, so a uniformly stretched strip is not in equilibrium at
+    a uniform strain and the discrete model is soft there (measured: EA -0.7 % on the 50 x 5
+    column, whose linear buckling load was -1.3 %; see the README). This function returns the
+    weights G + dG with the smallest change sum_p |dG_p|^2 / w_p (w_p = W_ab A_b) such that
+    the reproduction conditions sum_b dG_ab (x) m_ab = 0 (m: the tangent coordinates, and their
+    quadratic monomials for order 2) still hold at every particle and R_b = B_b holds in each
+    particle's tangent plane (2 rows per particle). model_from_arrays applies it to nearly
+    flat models only (:func:`_nearly_flat`). Only particles where R_b - B_b exceeds tol times
+    their spacing, and the owners of the pairs that reach them, take part (on a regular grid:
+    a band along the boundary). Returns (G_new, max residual |R - B| / spacing after).
+    """
+    X = np.asarray(positions, float)
+    n = len(X)
+    own = nb.owner
+    nbr = nb.idx.astype(np.int64)
+    t1 = frames[:, 0]
+    t2 = frames[:, 1]
+
+    def residual(Gw):
+        R = np.zeros((n, 3))
+        T = Gw[:, 0, None] * t1[own] + Gw[:, 1, None] * t2[own]  # 3-D gradient weight of pair
+        np.add.at(R, nbr, areas[own, None] * T)
+        np.add.at(R, own, -areas[own, None] * T)
+        R -= B
+        return np.stack([np.einsum("nk,nk->n", t1, R), np.einsum("nk,nk->n", t2, R)], axis=1)
+
+    res = residual(G)
+    scale = np.asarray(spacing, float)
+    need = np.flatnonzero(np.max(np.abs(res), axis=1) > tol * scale)
+    if len(need) == 0:
+        return G, float(np.max(np.abs(res) / scale[:, None]))
+    # active owners: the particles needing a correction (the others keep their weights)
+    mark = np.zeros(n, bool)
+    mark[need] = True
+    pairs = np.flatnonzero(mark[own])
+    a, b = own[pairs], nbr[pairs]
+    npv = len(pairs)
+    dX = X[b] - X[a]
+    xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)], axis=1)
+    mono = [xi[:, 0], xi[:, 1]]
+    if order == 2:
+        mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
+    nm = len(mono)
+    col = np.arange(npv)
+    rows, cols, vals = [], [], []
+    for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
+        for m, v in enumerate(mono):
+            rows.append((a * 2 + i) * nm + m)
+            cols.append(2 * col + i)
+            vals.append(v / scale[a])
+    base = 2 * nm * n
+    for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
+        for k, tk in enumerate((t1, t2)):
+            rows.append(base + 2 * b + k)
+            cols.append(2 * col + i)
+            vals.append(areas[a] * np.einsum("pk,pk->p", tk[b], ti[a]) / areas[b])
+        rows.append(base + 2 * a + i)
+        cols.append(2 * col + i)
+        vals.append(-np.ones(npv))
+    rows = np.concatenate(rows)
+    used, rows = np.unique(rows, return_inverse=True)
+    C = sp.csr_matrix((np.concatenate(vals), (rows, np.concatenate(cols))),
+                      shape=(len(used), 2 * npv))
+    target = np.zeros(len(used))
+    integ = used >= base
+    pb, kb = np.divmod(used[integ] - base, 2)
+    target[integ] = -res[pb, kb] / areas[pb]
+    w = np.repeat(cubic_spline_array(np.linalg.norm(dX, axis=1), 0.5 * (h[a] + h[b]))
+                  * areas[b], 2)
+    S = (C @ sp.diags(w) @ C.T).tocsc()
+    if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
+        eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
+        lam = spla.spsolve(S + eps * sp.identity(S.shape[0], format="csc"), target)
+    else:
+        d = S.diagonal()
+        lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
+                         M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
+    Gn = np.array(G, dtype=float, copy=True)
+    Gn[pairs] += (w * (C.T @ lam)).reshape(-1, 2)
+    return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
+
+
 def reference_gradients(X, N, G, nb: NeighbourList):
     """(grad X, grad N, sum_b G_ab): A_alpha (n, 3, 2), D_alpha (n, 3, 2) and (n, 2), block by
     block of pairs (Eq. 4: grad f_a = sum_b (f_b - f_a) G_ab)."""
@@ -291,11 +440,15 @@ def _check_correction(eig, positions, nb, source):
 def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
                       cells=None, sets=None, source: str = "model",
-                      gradient_order: int = DEFAULT_GRADIENT_ORDER) -> Model:
+                      gradient_order: int = DEFAULT_GRADIENT_ORDER,
+                      integration_correction: bool = True) -> Model:
     """Build a model from plain arrays: any particle set on a mid-surface.
 
     positions (n, 3), normals (n, 3), areas (n,), thickness scalar or (n,). ``spacing``
-    defaults to sqrt(area) of each particle; h = h_factor * spacing.
+    defaults to sqrt(area) of each particle; h = h_factor * spacing. With cells (the surface
+    connectivity, whose boundary edges give the boundary term) and integration_correction,
+    the gradient weights are made to satisfy the integration constraint
+    (:func:`integration_consistent_weights`); without cells they stay the Eq. (4)-(5) weights.
     """
     X = np.ascontiguousarray(positions, dtype=np.float64)
     n = len(X)
@@ -323,6 +476,9 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     else:
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
+    if integration_correction and cells and _nearly_flat(X, Nrm, G, h, nb):
+        G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
+                                              boundary_vectors(X, Nrm, cells), gradient_order)
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
@@ -343,9 +499,11 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
                         h_factor: float = DEFAULT_H_FACTOR, source: str = "model",
-                        gradient_order: int = DEFAULT_GRADIENT_ORDER) -> Model:
+                        gradient_order: int = DEFAULT_GRADIENT_ORDER,
+                        integration_correction: bool = True) -> Model:
     """Build a model from a generator's or a mesh's :class:`SurfaceGeometry`."""
     return model_from_arrays(geometry.positions, geometry.normals, geometry.areas, thickness,
                              material, tangents=geometry.tangents, spacing=geometry.spacing,
                              h_factor=h_factor, cells=geometry.cells, sets=geometry.sets,
-                             source=source, gradient_order=gradient_order)
+                             source=source, gradient_order=gradient_order,
+                             integration_correction=integration_correction)

@@ -1,0 +1,90 @@
+"""Membrane patch test in equilibrium: the integration-corrected gradient weights.
+
+A flat patch whose boundary particles are given the displacement of a uniform strain must, at
+equilibrium (K u = 0 on the free particles), take that linear displacement everywhere and a
+uniform membrane force. With the energy-based forces f_b = -sum_a A_a P_a dF_a/dx_b this holds
+only if the gradient weights satisfy the integration constraint (sphshell.model.
+integration_consistent_weights); the Randles-Libersky weights of Eqs. (4)-(5) alone fail it
+near boundaries and wherever the particles are irregular, which the second half checks (so the
+test can fail).
+"""
+
+import numpy as np
+import pytest
+
+from sphshell.cases import STEEL
+from sphshell.explicit import Mechanics, internal_forces
+from sphshell.geometry import SurfaceGeometry, lumped_nodal_areas, rectangular_plate
+from sphshell.model import boundary_vectors, model_from_geometry
+from sphshell.tangent import tangent_stiffness
+
+STRAIN = np.array([[1e-3, 2e-4], [2e-4, -5e-4]])  # du/dX in the plane (not symmetric)
+
+
+def _patch(irregular):
+    g = rectangular_plate(40.0, 40.0, 11, 11)
+    if irregular:  # interior particles moved by up to 0.3 spacings; areas from the moved cells
+        rng = np.random.default_rng(7)
+        X = g.positions.copy()
+        edge = np.unique(np.concatenate([g.sets[k] for k in ("x0", "x1", "y0", "y1")]))
+        inner = np.setdiff1d(np.arange(len(X)), edge)
+        X[inner, :2] += rng.uniform(-1.2, 1.2, (len(inner), 2))
+        g = SurfaceGeometry(X, g.normals, lumped_nodal_areas(X, g.cells[0][1]), g.tangents,
+                            g.cells, g.sets, g.spacing)
+    return g
+
+
+def _equilibrium(g, integration):
+    m = model_from_geometry(g, 1.0, STEEL, integration_correction=integration)
+    mech = Mechanics(m, m.mass, m.rotary_inertia, 0.05, 0.0)
+    K = tangent_stiffness(mech, m.positions.copy(), m.normals.copy()).tocsr()
+    n = m.n
+    X = m.positions
+    edge = np.unique(np.concatenate([g.sets[k] for k in ("x0", "x1", "y0", "y1")]))
+    exact = np.zeros((n, 5))
+    exact[:, :2] = X[:, :2] @ STRAIN.T
+    fixed = np.zeros((n, 5), bool)
+    fixed[edge, :2] = True
+    fixed[:, 2:] = True  # a membrane problem: no deflection, no rotation
+    c, f = fixed.ravel(), ~fixed.ravel()
+    u = exact.ravel().copy()
+    u[f] = 0.0
+    from scipy.sparse.linalg import spsolve
+    u[f] = spsolve(K[f][:, f].tocsc(), -(K[f][:, c] @ u[c]))
+    u = u.reshape(n, 5)
+    ws = internal_forces(mech, X + u[:, :3], m.normals)
+    return m, u, exact, ws
+
+
+@pytest.mark.parametrize("irregular", [False, True])
+def test_uniform_strain_is_the_equilibrium_state(irregular):
+    g = _patch(irregular)
+    m, u, exact, ws = _equilibrium(g, True)
+    scale = np.max(np.abs(exact[:, :2]))
+    assert np.max(np.abs(u[:, :2] - exact[:, :2])) < 1e-9 * scale
+    # uniform membrane forces N = C eps (eps the symmetric part, small strain)
+    E, nu, t = STEEL.E, STEEL.nu, 1.0
+    eps = 0.5 * (STRAIN + STRAIN.T)
+    C = E * t / (1 - nu ** 2)
+    N11 = C * (eps[0, 0] + nu * eps[1, 1])
+    assert np.allclose(ws.resultants[:, 0], N11, rtol=2e-3)  # Green-Lagrange: O(strain)
+    assert np.ptp(ws.resultants[:, 0]) < 1e-6 * abs(N11) + 2e-3 * abs(N11)
+
+
+@pytest.mark.parametrize("irregular", [False, True])
+def test_eq4_weights_alone_fail_the_patch_test(irregular):
+    g = _patch(irregular)
+    _, u, exact, _ = _equilibrium(g, False)
+    scale = np.max(np.abs(exact[:, :2]))
+    assert np.max(np.abs(u[:, :2] - exact[:, :2])) > 1e-3 * scale
+
+
+def test_boundary_vectors_integrate_the_position_gradient():
+    """sum_b B_b (x) X_b = A I and sum_b B_b = 0 (divergence theorem for X), curved edges too."""
+    g = _patch(True)
+    B = boundary_vectors(g.positions, g.normals, g.cells)
+    assert np.allclose(B.sum(axis=0), 0.0, atol=1e-12)
+    M = B[:, :2].T @ g.positions[:, :2]
+    assert np.allclose(M, 1600.0 * np.eye(2), rtol=1e-12)
+    interior = np.linalg.norm(B, axis=1) == 0
+    assert interior.sum() == 81
