@@ -49,8 +49,9 @@ def test_column_post_buckling_path(column_run):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not reached yet: Pc -0.99 %, path -3.4 % at 60 mm, "
-                   "the force overshoots to 34 kN just past 2 mm (see issue notes)")
+@pytest.mark.xfail(strict=True, reason="not reached yet: Pc -0.02 % is within 0.5 %, but the path "
+                   "is -2.5 % at 60 mm and the force overshoots to 34 kN at the dynamic "
+                   "buckling, ringing until about 8 mm (see issue notes)")
 def test_column_meets_the_issue_targets(column_run):
     case, solver, r = column_run
     Pc, _ = critical_load_from_postbuckling(r[:, 3], r[:, 2], case.length, case.imperfection)
