@@ -291,7 +291,7 @@ def boundary_vectors(positions, normals, cells) -> np.ndarray:
     return B
 
 
-def _nearly_flat(X, N, G, h, nb) -> bool:
+def _nearly_flat(h, grad_N) -> bool:
     """True where the integration constraint is well posed: max_a h_a |grad N|_a <= FLAT_LIMIT.
 
     In each tangent plane the constraint is exact for plane particle sets; on curved ones the
@@ -301,7 +301,6 @@ def _nearly_flat(X, N, G, h, nb) -> bool:
     keep the Eq. (4)-(5) weights (the column with its L/1000 imperfection, h kappa ~ 1e-3,
     gives the same buckling load to 1e-9 for regularisations 1e-12 to 1e-8).
     """
-    _, grad_N, _ = reference_gradients(X, N, G, nb)
     return float(np.max(h * np.sqrt(np.sum(grad_N ** 2, axis=(1, 2))))) <= FLAT_LIMIT
 
 
@@ -321,9 +320,8 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     the reproduction conditions sum_b dG_ab (x) m_ab = 0 (m: the tangent coordinates, and their
     quadratic monomials for order 2) still hold at every particle and R_b = B_b holds in each
     particle's tangent plane (2 rows per particle). model_from_arrays applies it to nearly
-    flat models only (:func:`_nearly_flat`). Only particles where R_b - B_b exceeds tol times
-    their spacing, and the owners of the pairs that reach them, take part (on a regular grid:
-    a band along the boundary). Returns (G_new, max residual |R - B| / spacing after).
+    flat models only (:func:`_nearly_flat`). Only the weights of the particles where R_b - B_b
+    exceeds tol times their spacing change (on a regular grid: a band along the boundary). Returns (G_new, max residual |R - B| / spacing after).
     """
     X = np.asarray(positions, float)
     n = len(X)
@@ -476,10 +474,11 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     else:
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     _check_correction(eig, X, nb, source)
-    if integration_correction and cells and _nearly_flat(X, Nrm, G, h, nb):
+    grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
+    if integration_correction and cells and _nearly_flat(h, grad_N):
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
                                               boundary_vectors(X, Nrm, cells), gradient_order)
-    grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
+        grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
         W[pairs] = cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
