@@ -67,3 +67,27 @@ def test_neighbour_lists_are_symmetric(plate_model):
     nb = plate_model.neighbours
     assert np.array_equal(nb.owner[nb.rev], nb.idx)
     assert np.array_equal(nb.idx[nb.rev], nb.owner)
+
+
+def test_quadratic_weights_fall_back_to_linear_where_neighbours_are_too_few(steel):
+    """gradient_order = 2 on a coarse strip (25 x 3): the corners have too few neighbours for
+    the five quadratic monomials; they keep the Eq. (4)-(5) weights instead of failing, and
+    the particles with enough neighbours differentiate a quadratic field exactly."""
+    from sphshell.model import model_from_geometry, quadratic_gradient_weights
+    from sphshell.model import MIN_CORRECTION_EIGENVALUE
+    g = rectangular_plate(200.0, 10.0, 25, 3)
+    m = model_from_geometry(g, 5.0, steel, gradient_order=2, integration_correction=False)
+    X = m.positions
+    _, eig2 = quadratic_gradient_weights(X, m.frames, m.areas, m.h, m.neighbours)
+    quadratic = eig2 >= MIN_CORRECTION_EIGENVALUE
+    assert 0 < np.count_nonzero(~quadratic) < m.n // 4
+    corners = [int(np.argmin(np.hypot(X[:, 0] - cx, X[:, 1] - cy)))
+               for cx in (0.0, 200.0) for cy in (0.0, 10.0)]
+    assert not np.any(quadratic[corners])
+    lin = _gradient(m, 1.0 + 0.3 * X[:, 0] - 2.0 * X[:, 1])
+    assert np.allclose(lin, [0.3, -2.0], atol=1e-10)  # linear: exact everywhere
+    f = 0.01 * X[:, 0] ** 2 - 0.02 * X[:, 0] * X[:, 1] + 0.05 * X[:, 1] ** 2
+    exact = np.stack([0.02 * X[:, 0] - 0.02 * X[:, 1], -0.02 * X[:, 0] + 0.1 * X[:, 1]], axis=1)
+    err = np.abs(_gradient(m, f) - exact).max(axis=1)
+    assert np.all(err[quadratic] < 1e-9)
+    assert np.all(err[~quadratic] > 1e-6)  # first order at the fallback particles

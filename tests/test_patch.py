@@ -34,8 +34,9 @@ def _patch(irregular):
     return g
 
 
-def _equilibrium(g, integration):
-    m = model_from_geometry(g, 1.0, STEEL, integration_correction=integration)
+def _equilibrium(g, integration, order=1):
+    m = model_from_geometry(g, 1.0, STEEL, integration_correction=integration,
+                            gradient_order=order)
     mech = Mechanics(m, m.mass, m.rotary_inertia, 0.05, 0.0)
     K = tangent_stiffness(mech, m.positions.copy(), m.normals.copy()).tocsr()
     n = m.n
@@ -56,10 +57,15 @@ def _equilibrium(g, integration):
     return m, u, exact, ws
 
 
-@pytest.mark.parametrize("irregular", [False, True])
-def test_uniform_strain_is_the_equilibrium_state(irregular):
+# Quadratic weights (order 2) on the irregular patch: the constraint cannot hold together with
+# exact quadratic reproduction, because then sum_b R_b f_b = sum_a A_a grad f(X_a) for quadratic
+# f, which equals the trapezoidal boundary sum only if the nodal areas integrate linear
+# functions exactly (they do on the regular grid, not on the moved particles: residual left
+# 6e-4 spacings, displacement error 2e-4). Measured, not asserted; order 2 is tested regular.
+@pytest.mark.parametrize("irregular, order", [(False, 1), (True, 1), (False, 2)])
+def test_uniform_strain_is_the_equilibrium_state(irregular, order):
     g = _patch(irregular)
-    m, u, exact, ws = _equilibrium(g, True)
+    m, u, exact, ws = _equilibrium(g, True, order)
     scale = np.max(np.abs(exact[:, :2]))
     assert np.max(np.abs(u[:, :2] - exact[:, :2])) < 1e-9 * scale
     # uniform membrane forces N = C eps (eps the symmetric part, small strain)

@@ -246,7 +246,7 @@ def quadratic_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     ev = np.linalg.eigvalsh(M[has])
     eig[has] = ev[:, 0] / np.maximum(ev[:, -1], 1e-300) * 1e2  # ~O(1e-1..1) when well posed
     Minv = np.zeros_like(M)
-    ok = eig > 0
+    ok = eig >= MIN_CORRECTION_EIGENVALUE  # the others get no weights (G = 0)
     Minv[ok] = np.linalg.inv(M[ok])
     G = np.empty((len(nb.idx), 2))
     for pairs, a, b in nb.blocks():
@@ -305,7 +305,7 @@ def _nearly_flat(h, grad_N) -> bool:
 
 
 def integration_consistent_weights(positions, frames, areas, spacing, h, nb: NeighbourList,
-                                   G, B, order: int = 1, tol: float = INTEGRATION_TOLERANCE):
+                                   G, B, quadratic=None, tol: float = INTEGRATION_TOLERANCE):
     """Gradient weights that also satisfy the discrete divergence theorem (patch test).
 
     Corrected weights reproduce linear fields (Eqs. 4-5), but the energy-based forces
@@ -318,7 +318,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     column, whose linear buckling load was -1.3 %; see the README). This function returns the
     weights G + dG with the smallest change sum_p |dG_p|^2 / w_p (w_p = W_ab A_b) such that
     the reproduction conditions sum_b dG_ab (x) m_ab = 0 (m: the tangent coordinates, and their
-    quadratic monomials for order 2) still hold at every particle and R_b = B_b holds in each
+    quadratic monomials where ``quadratic`` is set) still hold at every particle and R_b = B_b holds in each
     particle's tangent plane (2 rows per particle). model_from_arrays applies it to nearly
     flat models only (:func:`_nearly_flat`). Only the weights of the particles where R_b - B_b
     exceeds tol times their spacing change (on a regular grid: a band along the boundary). Returns (G_new, max residual |R - B| / spacing after).
@@ -352,16 +352,18 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     dX = X[b] - X[a]
     xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)], axis=1)
     mono = [xi[:, 0], xi[:, 1]]
-    if order == 2:
+    quad = np.zeros(npv, bool) if quadratic is None else np.asarray(quadratic, bool)[a]
+    if quad.any():  # the quadratic monomials for the owners with quadratic weights only
         mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
     nm = len(mono)
     col = np.arange(npv)
     rows, cols, vals = [], [], []
     for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
         for m, v in enumerate(mono):
-            rows.append((a * 2 + i) * nm + m)
-            cols.append(2 * col + i)
-            vals.append(v / scale[a])
+            keep = slice(None) if m < 2 else quad
+            rows.append(((a * 2 + i) * nm + m)[keep])
+            cols.append((2 * col + i)[keep])
+            vals.append((v / scale[a])[keep])
     base = 2 * nm * n
     for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
         for k, tk in enumerate((t1, t2)):
@@ -435,6 +437,17 @@ def _check_correction(eig, positions, nb, source):
             f"neighbours in two directions of its tangent plane.")
 
 
+def _with_quadratic_weights(X, frames, areas, h, nb: NeighbourList, G_linear):
+    """The quadratic-consistent weights where a particle's neighbourhood supports them, the
+    linear (Eq. 4-5) ones elsewhere: a corner of a coarse strip can have too few neighbours for
+    the five monomials (normalised smallest eigenvalue of M below MIN_CORRECTION_EIGENVALUE)
+    and falls back to first order. Returns (G, quadratic mask per particle)."""
+    G2, eig2 = quadratic_gradient_weights(X, frames, areas, h, nb)
+    quadratic = eig2 >= MIN_CORRECTION_EIGENVALUE
+    G = np.where(quadratic[nb.owner][:, None], G2, G_linear)
+    return G, quadratic
+
+
 def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
                       cells=None, sets=None, source: str = "model",
@@ -467,17 +480,17 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     spacing = np.ascontiguousarray(np.broadcast_to(np.asarray(spacing, float), (n,)))
     h = h_factor * spacing
     nb = find_neighbours(X, h)
-    if gradient_order == 1:
-        G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
-    elif gradient_order == 2:
-        G, eig = quadratic_gradient_weights(X, frames, areas, h, nb)
-    else:
+    if gradient_order not in (1, 2):
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
+    G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
     _check_correction(eig, X, nb, source)
+    quadratic = np.zeros(n, bool)
+    if gradient_order == 2:
+        G, quadratic = _with_quadratic_weights(X, frames, areas, h, nb, G)
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     if integration_correction and cells and _nearly_flat(h, grad_N):
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
-                                              boundary_vectors(X, Nrm, cells), gradient_order)
+                                              boundary_vectors(X, Nrm, cells), quadratic)
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
