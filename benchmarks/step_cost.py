@@ -1,8 +1,12 @@
-"""Cost of one explicit step: time per particle-neighbour pair on flat plates, and peak memory.
+"""Cost of one explicit step: time per particle-neighbour pair on flat plates and curved
+shells, and peak memory.
 
 Builds flat square-ish steel plates of N = 250, 2 500 and 25 000 particles (250 000 with
 --large; 250 000 and 1 000 000 with --huge), clamped along one short edge and loaded by a
-transverse force on the opposite edge, and times ``ExplicitSolver.step`` (the whole compiled
+transverse force on the opposite edge, and the same grids bent into cylindrical panels
+(``--shapes plate cylinder``, the default: the grid's first direction along an arc of 1 rad,
+so that every particle's neighbours lie off its tangent plane, with the curved model's
+weights: no integration correction, which is only applied to nearly flat models), and times ``ExplicitSolver.step`` (the whole compiled
 time loop: three neighbour passes of the internal forces, normal filter, velocity update,
 constraints, configuration update, energy accounting) after a warm-up, on 1 thread and on all
 threads (numba.set_num_threads). The plate starts in motion (smooth bending velocity plus a
@@ -13,6 +17,7 @@ small seeded random part) so that the timed steps see a developed state.
     python benchmarks/step_cost.py --tiny     # one tiny plate, a few steps (smoke test)
     python benchmarks/step_cost.py --large    # adds N = 250 000
     python benchmarks/step_cost.py --huge     # adds N = 250 000 and 1 000 000
+    python benchmarks/step_cost.py --shapes plate   # flat plates only
 
 Each time is the best of --repeats batches of ``steps`` steps (about --target seconds each; at
 most 4 batches from N = 250 000 on), the batches of the thread counts alternating so that a
@@ -32,9 +37,11 @@ bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. Sizes whose estim
 exceeds the available memory are skipped.
 
 The JSON keys ``ns_per_pair_1thread``, ``ns_per_pair_all_threads``, ``speedup_2threads``,
-``speedup_all_threads`` and ``peak_bytes_per_particle`` refer to N = 25 000 when it is run
-(else to the largest size; ``reference_n`` says which); ``speedup_2threads`` is null where numba
-has fewer than 2 threads.
+``speedup_all_threads`` and ``peak_bytes_per_particle`` refer to the flat plate of N = 25 000
+when it is run (else to the largest size of the first shape; ``reference_n`` and
+``reference_shape`` say which); ``speedup_2threads`` is null where numba has fewer than 2
+threads. ``curved`` holds the same keys for the cylindrical panel of the same size. Each row
+of ``sizes`` names its ``shape``.
 """
 
 from __future__ import annotations
@@ -54,7 +61,7 @@ import numpy as np
 
 from sphshell.boundary import Force, Support, ramp
 from sphshell.explicit import ExplicitSettings, ExplicitSolver
-from sphshell.geometry import rectangular_plate
+from sphshell.geometry import cylindrical_panel, rectangular_plate
 from sphshell.material import ElasticMaterial
 from sphshell.model import model_from_geometry
 
@@ -70,25 +77,45 @@ SPACING = 2.0  # mm
 THICKNESS = 1.0  # mm
 
 
-def build(n: int, threads: int) -> ExplicitSolver:
+SHAPES = ("plate", "cylinder")
+PANEL_ANGLE = 1.0  # rad: arc of the cylindrical panel (radius = arc length / angle)
+
+
+def geometry(n: int, shape: str):
+    """The N-particle grid as a flat plate or a cylindrical panel, with its clamped and its
+    loaded edge set and the load direction (transverse to the surface there)."""
     nx, ny = GRIDS[n]
-    g = rectangular_plate(SPACING * (nx - 1), SPACING * (ny - 1), nx, ny)
-    model = model_from_geometry(g, THICKNESS, STEEL, source=f"plate {nx}x{ny}")
+    if shape == "plate":
+        g = rectangular_plate(SPACING * (nx - 1), SPACING * (ny - 1), nx, ny)
+        return g, g.sets["x0"], g.sets["x1"], np.array([0.0, 0.0, 1.0])
+    if shape == "cylinder":  # axis z, the arc (nx particles) spans PANEL_ANGLE about +x
+        radius = SPACING * (nx - 1) / PANEL_ANGLE
+        g = cylindrical_panel(radius, SPACING * (ny - 1), PANEL_ANGLE, nx, ny, axis="z")
+        edge = g.sets["arc1"]
+        return g, g.sets["arc0"], edge, g.normals[edge[0]]
+    raise ValueError(f"unknown shape {shape!r}, expected one of {SHAPES}")
+
+
+def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
+    nx, ny = GRIDS[n]
+    g, clamped, loaded, direction = geometry(n, shape)
+    model = model_from_geometry(g, THICKNESS, STEEL, source=f"{shape} {nx}x{ny}")
     load = -1e-3 * STEEL.E * THICKNESS ** 3 * ny * SPACING / (nx * SPACING) ** 2
-    conditions = [Support(g.sets["x0"], ("clamped",)),
-                  Force(g.sets["x1"], (0.0, 0.0, load), ramp(1e-4), distributed=True)]
+    conditions = [Support(clamped, ("clamped",)),
+                  Force(loaded, tuple(load * direction), ramp(1e-4), distributed=True)]
     settings = ExplicitSettings(duration=1.0, threads=threads)
     solver = ExplicitSolver(model, conditions, settings, global_estimate=False)
     # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
     X = model.positions
-    L = float(np.ptp(X[:, 0]))
+    s = np.arange(model.n) % nx / max(nx - 1, 1)  # 0 at the clamped edge, 1 at the loaded one
     rng = np.random.default_rng(12345)
     v = solver.state.v
-    v[:, 2] = 100.0 * (X[:, 0] / L) ** 2
+    v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
     v += 1.0 * rng.standard_normal(v.shape)
-    v[g.sets["x0"]] = 0.0
+    v[clamped] = 0.0
+    del X
     return solver
 
 
@@ -147,15 +174,15 @@ def available_bytes() -> float:
     return math.inf if avail is None else float(avail)
 
 
-def peak_memory_child(n: int, thread_counts) -> dict:
-    """In this (fresh) process: peak memory of building and stepping the N-particle plate."""
-    warm = build(50, 1)  # load the compiled kernels, allocate the thread pool
+def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
+    """In this (fresh) process: peak memory of building and stepping the N-particle model."""
+    warm = build(50, 1, shape)  # load the compiled kernels, allocate the thread pool
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
     reset_peak_resident()
     base = resident_bytes()
-    solver = build(n, thread_counts[0])
+    solver = build(n, thread_counts[0], shape)
     for k in thread_counts:
         timed_batch(solver, k, 3)
     peak = peak_resident_bytes()
@@ -163,24 +190,25 @@ def peak_memory_child(n: int, thread_counts) -> dict:
             "peak_bytes_per_particle": (peak - base) / n}
 
 
-def peak_memory(n: int) -> float | None:
-    """Peak bytes per particle of the N-particle plate, measured in a fresh process."""
-    cmd = [sys.executable, os.path.abspath(__file__), "--peak-memory", str(n)]
+def peak_memory(n: int, shape: str = "plate") -> float | None:
+    """Peak bytes per particle of the N-particle model, measured in a fresh process."""
+    cmd = [sys.executable, os.path.abspath(__file__), "--peak-memory", str(n), "--shape", shape]
     out = subprocess.run(cmd, capture_output=True, text=True, check=True)
     return json.loads(out.stdout)["peak_bytes_per_particle"]
 
 
-def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int) -> dict:
+def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int,
+            shape: str = "plate") -> dict:
     """Best time per step over ``repeats`` batches for each thread count.
 
     The batches of the thread counts alternate, so that a slow phase of a shared machine
     affects them alike; the minimum is the least disturbed estimate.
     """
-    solver = build(n, thread_counts[0])
+    solver = build(n, thread_counts[0], shape)
     pairs = int(solver.model.neighbours.ptr[-1])
     # aim at target_s per timed batch with ~45 ns per pair per step on one thread
     steps = max(min_steps, int(target_s / (45e-9 * max(pairs, 1))))
-    row = {"n": n, "pairs": pairs, "pairs_per_particle": pairs / n, "steps": steps,
+    row = {"shape": shape, "n": n, "pairs": pairs, "pairs_per_particle": pairs / n, "steps": steps,
            "repeats": repeats}
     for k in thread_counts:  # warm-up (compilation is cached; pages, caches, thread pool)
         timed_batch(solver, k, max(2, steps // 5))
@@ -195,7 +223,7 @@ def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int
         row[f"particle_steps_per_s_{k}"] = n / dt
         row[f"us_per_particle_step_{k}"] = 1e6 * dt / n
     if not np.all(np.isfinite(solver.state.x)):
-        raise RuntimeError(f"N = {n}: the plate blew up during the benchmark")
+        raise RuntimeError(f"N = {n}: the {shape} blew up during the benchmark")
     return row
 
 
@@ -208,13 +236,16 @@ def main(argv=None):
     ap.add_argument("--no-memory", action="store_true", help="skip the peak-memory runs")
     ap.add_argument("--target", type=float, default=0.25, help="seconds per timed batch")
     ap.add_argument("--repeats", type=int, default=8, help="timed batches per thread count")
+    ap.add_argument("--shapes", nargs="+", choices=SHAPES, default=list(SHAPES),
+                    help="flat plates and/or cylindrical panels (default: both)")
     ap.add_argument("--peak-memory", type=int, metavar="N", help=argparse.SUPPRESS)
+    ap.add_argument("--shape", choices=SHAPES, default="plate", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
 
     nmax = numba.config.NUMBA_NUM_THREADS
     thread_counts = [1] + ([2] if nmax >= 2 else []) + ([nmax] if nmax > 2 else [])
     if a.peak_memory:  # child process of peak_memory()
-        print(json.dumps(peak_memory_child(a.peak_memory, thread_counts)))
+        print(json.dumps(peak_memory_child(a.peak_memory, thread_counts, a.shape)))
         return None
     if a.tiny:
         sizes, target, repeats, min_steps = [50], 0.02, 2, 5
@@ -225,22 +256,33 @@ def main(argv=None):
     skipped = [n for n in sizes if 2.0 * BYTES_PER_PARTICLE_GUESS * n > available_bytes()]
     sizes = [n for n in sizes if n not in skipped]
     rows = []
-    for n in sizes:
-        row = measure(n, thread_counts, target, repeats if n < 250000 else min(repeats, 4),
-                      min_steps)
-        measured = not (a.tiny or a.no_memory) and n >= MEMORY_FROM
-        row["peak_bytes_per_particle"] = peak_memory(n) if measured else None
-        rows.append(row)
+    for shape in a.shapes:
+        for n in sizes:
+            row = measure(n, thread_counts, target, repeats if n < 250000 else min(repeats, 4),
+                          min_steps, shape)
+            measured = not (a.tiny or a.no_memory) and n >= MEMORY_FROM
+            row["peak_bytes_per_particle"] = peak_memory(n, shape) if measured else None
+            rows.append(row)
     numba.set_num_threads(nmax)
 
-    ref = next((r for r in rows if r["n"] == 25000), rows[-1])
+    def summary(shape):
+        rs = [r for r in rows if r["shape"] == shape]
+        if not rs:
+            return None
+        ref = next((r for r in rs if r["n"] == 25000), rs[-1])
+        return {
+            "reference_n": ref["n"], "reference_shape": shape,
+            "ns_per_pair_1thread": ref["ns_per_pair_1"],
+            "ns_per_pair_all_threads": ref[f"ns_per_pair_{nmax}"],
+            "speedup_2threads": (ref["s_per_step_1"] / ref["s_per_step_2"]) if nmax >= 2
+            else None,
+            "speedup_all_threads": ref["s_per_step_1"] / ref[f"s_per_step_{nmax}"],
+            "peak_bytes_per_particle": ref["peak_bytes_per_particle"],
+        }
+
     out = {
-        "reference_n": ref["n"],
-        "ns_per_pair_1thread": ref["ns_per_pair_1"],
-        "ns_per_pair_all_threads": ref[f"ns_per_pair_{nmax}"],
-        "speedup_2threads": (ref["s_per_step_1"] / ref["s_per_step_2"]) if nmax >= 2 else None,
-        "speedup_all_threads": ref["s_per_step_1"] / ref[f"s_per_step_{nmax}"],
-        "peak_bytes_per_particle": ref["peak_bytes_per_particle"],
+        **summary(a.shapes[0]),
+        "curved": summary("cylinder") if a.shapes[0] != "cylinder" else None,
         "target_bytes_per_particle": TARGET_BYTES_PER_PARTICLE,
         "skipped_sizes": skipped,
         "threads_all": nmax,
@@ -252,17 +294,17 @@ def main(argv=None):
     if a.json:
         print(json.dumps(out, indent=2))
         return out
-    print(f"explicit step cost, flat clamped plates; numba {numba.__version__}, "
-          f"{nmax} thread(s) available")
-    print(f"{'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
+    print(f"explicit step cost, clamped flat plates and cylindrical panels; numba "
+          f"{numba.__version__}, {nmax} thread(s) available")
+    print(f"{'shape':>8} {'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
           f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}"
           f" | {'peak':>7} {'target':>7}")
-    print(f"{'':>8} {'':>9} {'':>6} | {'1 thread':>12} {f'{nmax} thr':>8} | "
+    print(f"{'':>8} {'':>8} {'':>9} {'':>6} | {'1 thread':>12} {f'{nmax} thr':>8} | "
           f"{'1 thread':>16} {f'{nmax} thr':>9} | {'1 thread':>16} {f'{nmax} thr':>8} | {'':>7}"
           f" | {'kB/part':>7} {'kB/part':>7}")
     for r in rows:
         mem = r["peak_bytes_per_particle"]
-        print(f"{r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | {r['ns_per_pair_1']:>12.1f} "
+        print(f"{r['shape']:>8} {r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | {r['ns_per_pair_1']:>12.1f} "
               f"{r[f'ns_per_pair_{nmax}']:>8.1f} | {r['particle_steps_per_s_1']:>16.3e} "
               f"{r[f'particle_steps_per_s_{nmax}']:>9.3e} | {r['us_per_particle_step_1']:>16.3f} "
               f"{r[f'us_per_particle_step_{nmax}']:>8.3f} | "

@@ -45,6 +45,9 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
     G = case.material.G
     Pt = timoshenko_critical_load(Pe, case.material.shear_factor * G * case.width * case.thickness)
     Pc, npts = critical_load_from_postbuckling(w, P, case.length, case.imperfection)
+    # the same fit to the fixed-end reaction, which does not carry the damping drag on the
+    # axial motion (the loaded end does: alpha m v / 2, about 150 N at mid-ramp)
+    Pc_fixed, _ = critical_load_from_postbuckling(w, r[:, 12], case.length, case.imperfection)
     path = []
     for d in CHECK_SHORTENINGS:
         i = int(np.argmin(np.abs(D - d)))
@@ -55,7 +58,8 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
     ref_all = Pe * clamped_elastica_load_ratio(D[late] / case.length)
     res = {
         "particles": f"{case.nx}x{case.ny}", "critical_load": Pc, "euler_load": Pe,
-        "critical_load_error": Pc / Pe - 1, "timoshenko_load": Pt,
+        "critical_load_error": Pc / Pe - 1, "critical_load_fixed_end": Pc_fixed,
+        "critical_load_fixed_end_error": Pc_fixed / Pe - 1, "timoshenko_load": Pt,
         "max_path_error_2_to_60mm": float(np.max(np.abs(P[late] / ref_all - 1))),
         "path": path, "energy_balance_error_max": float(np.max(np.abs(r[:, 11])) / np.max(np.abs(r[:, 7]))),
         "kinetic_to_internal_max_after_2mm": float(np.max(r[late, 6] / r[late, 4])),
@@ -68,6 +72,8 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
         print(f"critical load (elastica fit of the post-buckling branch, {npts} points): "
               f"{Pc:.1f} N   analytic 4 pi^2 EI/L^2 = {Pe:.1f} N   error {100 * (Pc / Pe - 1):+.2f} %"
               f"   (Timoshenko, shear-corrected: {Pt:.1f} N)")
+        print(f"  the same fit to the fixed-end reaction (no damping drag): {Pc_fixed:.1f} N, "
+              f"error {100 * (Pc_fixed / Pe - 1):+.2f} %")
         print(" end shortening   axial force   elastica    error")
         for p in path:
             print(f"   {p['end_shortening']:7.2f} mm   {p['axial_force']:9.1f} N  {p['elastica']:9.1f} N"

@@ -14,6 +14,8 @@ def test_step_cost_benchmark_runs_on_a_tiny_size():
     assert r.returncode == 0, r.stderr
     data = json.loads(r.stdout)
     assert "ns_per_pair_1thread" in data and "speedup_2threads" in data
+    assert {r["shape"] for r in data["sizes"]} == {"plate", "cylinder"}
+    assert data["reference_shape"] == "plate" and data["curved"]["reference_shape"] == "cylinder"
 
 
 def test_arch_static_variant_is_a_valid_static_case(tmp_path):

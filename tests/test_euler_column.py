@@ -48,12 +48,32 @@ def test_column_post_buckling_path(column_run):
     assert np.max(r[late, 6] / r[late, 4]) < 0.01
 
 
+def test_end_reactions_differ_by_the_damping_drag(column_run):
+    """The loaded-end reaction carries the drag of the mass-proportional damping on the axial
+    motion: at mid-ramp (t = 15 ms) the quintic ramp has no acceleration, the axial velocity is
+    linear along the column, and the two end reactions must differ by alpha m v_end / 2
+    (153.5 N, 0.66 % of the load there); at the end of the ramp (v = a = 0) they agree. This is
+    why the critical load is also reported from the fixed-end reaction (see the README)."""
+    case, solver, r = column_run
+    t, P_loaded, P_fixed = r[:, 0], r[:, 2], r[:, 12]
+    tau = 0.5
+    v_end = case.shortening * 30 * tau ** 2 * (1 - tau) ** 2 / case.duration  # quintic ramp
+    mass = case.material.rho * case.length * case.width * case.thickness
+    alpha = case.damping_fraction * case.first_bending_frequency
+    i = int(np.argmin(np.abs(t - tau * case.duration)))
+    assert P_loaded[i] - P_fixed[i] == pytest.approx(alpha * mass * v_end / 2, rel=0.02)
+    assert P_loaded[-1] - P_fixed[-1] == pytest.approx(0.0, abs=1e-3 * P_loaded[-1])
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="not reached yet: Pc -0.02 % is within 0.5 %, but the path "
-                   "is -2.5 % at 60 mm and the force overshoots to 34 kN at the dynamic "
-                   "buckling, ringing until about 8 mm (see issue notes)")
+@pytest.mark.xfail(strict=True, reason="not reached yet: the critical load from the loaded-end "
+                   "reaction is -0.02 %, but that reaction carries the damping drag (+0.56 % in "
+                   "the fitting window); from the fixed-end reaction it is -0.58 %. The path is "
+                   "-2.5 % at 60 mm and the force overshoots to 34 kN at the dynamic buckling, "
+                   "ringing until about 8 mm (see the README)")
 def test_column_meets_the_issue_targets(column_run):
     case, solver, r = column_run
-    Pc, _ = critical_load_from_postbuckling(r[:, 3], r[:, 2], case.length, case.imperfection)
-    assert Pc == pytest.approx(case.euler_load, rel=0.005)
+    for load in (r[:, 2], r[:, 12]):  # loaded-end and fixed-end reactions
+        Pc, _ = critical_load_from_postbuckling(r[:, 3], load, case.length, case.imperfection)
+        assert Pc == pytest.approx(case.euler_load, rel=0.005)
     assert _path_error(case, r, 2.0, 60.0) < 0.02

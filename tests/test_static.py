@@ -237,3 +237,29 @@ def test_perfect_column_switches_onto_the_buckled_branch(tmp_path):
     branch = np.abs(w) > 1.0
     assert branch.sum() >= 5 and np.abs(w[-1]) > 10.0  # the column bows out
     assert np.all(np.abs(P[branch] / 21311.0 - 1) < 0.03)  # at about the buckling load
+
+
+def test_static_column_with_the_fe_imperfection_within_one_percent_of_calculix(tmp_path):
+    """examples/euler_column_static.toml: the column with the imperfection of the CalculiX S8R
+    100 x 5 reference curve (mode 1, 0.01 h), arc length to 60 mm, 50 x 5 particles. Issue 3/5:
+    within 1 % of an FE shell reference; measured: at most 0.81 % below it over 2-60 mm
+    (-0.35 % at 2 mm, -0.40 % at 10 mm, -0.81 % at 60 mm). With the explicit example's L/1000
+    imperfection instead the same comparison gave -1.67 % at 2 mm: w0/w of the lateral
+    deflection, an imperfection effect, not a model error. 100 x 10: at most 0.31 %."""
+    path = ROOT / "examples" / "euler_column_static.toml"
+    s = run_analysis(build_case(load_case(path), path), tmp_path, progress=False)
+    assert s["status"] == "completed" and s["lpf_reached"] == pytest.approx(1.0)
+    d = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    header = (tmp_path / "history.csv").read_text().splitlines()[0].split(",")
+    D, P = d[:, header.index("end_shortening")], d[:, header.index("axial_force")]
+    assert D[-1] == pytest.approx(60.0, rel=1e-6)
+    ref = np.loadtxt(ROOT / "examples" / "references" / "euler_column_calculix_S8R_100x5.csv",
+                     delimiter=",", skiprows=1)
+    sel = (D >= 2.0) & (D <= 60.0)
+    err = P[sel] / np.interp(D[sel], ref[:, 0], ref[:, 1]) - 1
+    assert np.max(np.abs(err)) < 0.01
+    assert np.max(np.abs(err)) == pytest.approx(0.0081, abs=5e-4)  # what 50 x 5 measures
+    # against the inextensible, shear-rigid elastica: -1.1 % at 2-10 mm, -2.26 % at 60 mm (the
+    # 2 % target of the issue is not met at 60 mm; CalculiX itself is -1.3 % there)
+    el = P[sel] / (21589.8 * clamped_elastica_load_ratio(D[sel] / 200.0)) - 1
+    assert np.max(np.abs(el)) < 0.025

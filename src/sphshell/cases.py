@@ -86,7 +86,10 @@ def euler_column(case: ColumnCase = ColumnCase(), **settings):
 
 
 def column_history(solver: ExplicitSolver, case: ColumnCase):
-    """Monitor recording time, end shortening, axial force, mid-span deflection, energies."""
+    """Monitor recording time, end shortening, axial force (reaction at the loaded end),
+    mid-span deflection, energies, and the axial reaction at the fixed end (compression
+    positive, like the axial force; the two differ by the inertia and the damping drag of the
+    column, Sigma m (a + alpha v))."""
     sets = solver.model.sets
     X = solver.model.positions
     mid = np.flatnonzero(np.isclose(X[:, 0], X[np.argmin(np.abs(X[:, 0] - case.length / 2)), 0]))
@@ -98,11 +101,12 @@ def column_history(solver: ExplicitSolver, case: ColumnCase):
         rows.append((st.t, -float(np.mean(st.x[sets["x1"], 0] - X[sets["x1"], 0])),
                      -float(sv.reaction(sets["x1"])[0]), float(np.mean(st.x[mid, 2])),
                      e.internal, e.hourglass, e.kinetic, e.external_work, e.viscous_dissipation,
-                     e.damping_dissipation, e.filter_dissipation, e.balance_error))
+                     e.damping_dissipation, e.filter_dissipation, e.balance_error,
+                     float(sv.reaction(sets["x0"])[0])))
 
     return rows, monitor
 
 
 COLUMN_FIELDS = ("time", "end_shortening", "axial_force", "midspan_deflection", "internal",
                  "hourglass", "kinetic", "external_work", "viscous_dissipation",
-                 "damping_dissipation", "filter_dissipation", "balance_error")
+                 "damping_dissipation", "filter_dissipation", "balance_error", "fixed_end_force")

@@ -65,15 +65,23 @@ def cmd_check(args) -> int:
     print(f"  particles            {s['particles']}")
     print(f"  neighbours/particle  min {s['neighbours_min']}, mean {s['neighbours_mean']:.1f}, "
           f"max {s['neighbours_max']}")
+    explicit = built.case.analysis == "explicit"
+    if explicit:
+        _print_explicit_estimates(s)
+    print(f"  memory               {s['memory_bytes'] / 1e6:.1f} MB")
+    if not explicit:  # a static or buckle run has no time step; its cost is not estimated
+        print(f"  (a {built.case.analysis} analysis: no time step; run it to see its cost)")
+    print(f"  sets                 " + ", ".join(f"{k} ({len(v)})" for k, v in built.sets.items()))
+    return 0
+
+
+def _print_explicit_estimates(s: dict):
     print(f"  time step            {s['dt']:.4g} (safety {s['safety_factor']}, governed by "
           f"{s['dt_governing']}: membrane {s['dt_membrane']:.3g}, shear {s['dt_shear']:.3g}, "
           f"rotation {s['dt_rotation']:.3g}, global {s['dt_global']:.3g} with damping ratio "
           f"{s['dt_damping_ratio']:.2g})")
     print(f"  steps                {s['steps']}")
-    print(f"  memory               {s['memory_bytes'] / 1e6:.1f} MB")
     print(f"  run time estimate    {s['run_time_estimate_s']:.0f} s on {s['threads']} thread(s)")
-    print(f"  sets                 " + ", ".join(f"{k} ({len(v)})" for k, v in built.sets.items()))
-    return 0
 
 
 def cmd_plot(args) -> int:
