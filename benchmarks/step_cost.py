@@ -3,10 +3,11 @@ shells, and peak memory.
 
 Builds flat square-ish steel plates of N = 250, 2 500 and 25 000 particles (250 000 with
 --large; 250 000 and 1 000 000 with --huge), clamped along one short edge and loaded by a
-transverse force on the opposite edge, and the same grids bent into cylindrical panels
-(``--shapes plate cylinder``, the default: the grid's first direction along an arc of 1 rad,
-so that every particle's neighbours lie off its tangent plane, with the curved model's
-weights: no integration correction, which is only applied to nearly flat models), and times ``ExplicitSolver.step`` (the whole compiled
+transverse force on the opposite edge, and curved shells of the same particle counts:
+cylindrical panels of radius 40 mm = 20 spacings (``--shapes plate cylinder``, the default;
+at most 61 particles along an arc of up to 3 rad, the rest along the axis), as curved as the
+paper's arch (h kappa = 0.065 against its 0.075), so that they get the curved model's weights
+(no integration correction, which is only applied to nearly flat models); and times ``ExplicitSolver.step`` (the whole compiled
 time loop: three neighbour passes of the internal forces, normal filter, velocity update,
 constraints, configuration update, energy accounting) after a warm-up, on 1 thread and on all
 threads (numba.set_num_threads). The plate starts in motion (smooth bending velocity plus a
@@ -78,7 +79,8 @@ THICKNESS = 1.0  # mm
 
 
 SHAPES = ("plate", "cylinder")
-PANEL_ANGLE = 1.0  # rad: arc of the cylindrical panel (radius = arc length / angle)
+PANEL_RADIUS = 20 * SPACING  # mm: h kappa = 1.3 / 20 = 0.065, curved (the arch: 0.075)
+PANEL_ARC_MAX = 61  # particles along the arc at most (an arc of 3 rad)
 
 
 def geometry(n: int, shape: str):
@@ -87,18 +89,21 @@ def geometry(n: int, shape: str):
     nx, ny = GRIDS[n]
     if shape == "plate":
         g = rectangular_plate(SPACING * (nx - 1), SPACING * (ny - 1), nx, ny)
-        return g, g.sets["x0"], g.sets["x1"], np.array([0.0, 0.0, 1.0])
-    if shape == "cylinder":  # axis z, the arc (nx particles) spans PANEL_ANGLE about +x
-        radius = SPACING * (nx - 1) / PANEL_ANGLE
-        g = cylindrical_panel(radius, SPACING * (ny - 1), PANEL_ANGLE, nx, ny, axis="z")
+        return g, g.sets["x0"], g.sets["x1"], np.array([0.0, 0.0, 1.0]), nx
+    if shape == "cylinder":  # axis z; the arc (n_arc particles, index fastest) about +x
+        n_arc = min(nx, PANEL_ARC_MAX)
+        n_axial = max(n // n_arc, 2)
+        angle = SPACING * (n_arc - 1) / PANEL_RADIUS
+        g = cylindrical_panel(PANEL_RADIUS, SPACING * (n_axial - 1), angle, n_arc, n_axial,
+                              axis="z")
         edge = g.sets["arc1"]
-        return g, g.sets["arc0"], edge, g.normals[edge[0]]
+        return g, g.sets["arc0"], edge, g.normals[edge[0]], n_arc
     raise ValueError(f"unknown shape {shape!r}, expected one of {SHAPES}")
 
 
 def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
     nx, ny = GRIDS[n]
-    g, clamped, loaded, direction = geometry(n, shape)
+    g, clamped, loaded, direction, n_first = geometry(n, shape)
     model = model_from_geometry(g, THICKNESS, STEEL, source=f"{shape} {nx}x{ny}")
     load = -1e-3 * STEEL.E * THICKNESS ** 3 * ny * SPACING / (nx * SPACING) ** 2
     conditions = [Support(clamped, ("clamped",)),
@@ -109,7 +114,7 @@ def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
     X = model.positions
-    s = np.arange(model.n) % nx / max(nx - 1, 1)  # 0 at the clamped edge, 1 at the loaded one
+    s = np.arange(model.n) % n_first / (n_first - 1)  # 0 at the clamped edge, 1 at the loaded
     rng = np.random.default_rng(12345)
     v = solver.state.v
     v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
@@ -187,7 +192,7 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
         timed_batch(solver, k, 3)
     peak = peak_resident_bytes()
     return {"n": n, "baseline_bytes": base, "peak_bytes": peak,
-            "peak_bytes_per_particle": (peak - base) / n}
+            "peak_bytes_per_particle": (peak - base) / solver.model.n}
 
 
 def peak_memory(n: int, shape: str = "plate") -> float | None:
@@ -208,7 +213,9 @@ def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int
     pairs = int(solver.model.neighbours.ptr[-1])
     # aim at target_s per timed batch with ~45 ns per pair per step on one thread
     steps = max(min_steps, int(target_s / (45e-9 * max(pairs, 1))))
-    row = {"shape": shape, "n": n, "pairs": pairs, "pairs_per_particle": pairs / n, "steps": steps,
+    particles = solver.model.n  # the panel's grid can be a few particles short of n
+    row = {"shape": shape, "n": n, "particles": particles, "pairs": pairs,
+           "pairs_per_particle": pairs / particles, "steps": steps,
            "repeats": repeats}
     for k in thread_counts:  # warm-up (compilation is cached; pages, caches, thread pool)
         timed_batch(solver, k, max(2, steps // 5))
@@ -220,8 +227,8 @@ def measure(n: int, thread_counts, target_s: float, repeats: int, min_steps: int
         dt = best[k]
         row[f"s_per_step_{k}"] = dt
         row[f"ns_per_pair_{k}"] = 1e9 * dt / pairs
-        row[f"particle_steps_per_s_{k}"] = n / dt
-        row[f"us_per_particle_step_{k}"] = 1e6 * dt / n
+        row[f"particle_steps_per_s_{k}"] = particles / dt
+        row[f"us_per_particle_step_{k}"] = 1e6 * dt / particles
     if not np.all(np.isfinite(solver.state.x)):
         raise RuntimeError(f"N = {n}: the {shape} blew up during the benchmark")
     return row

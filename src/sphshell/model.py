@@ -325,16 +325,16 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     """
     X = np.asarray(positions, float)
     n = len(X)
-    own = nb.owner
-    nbr = nb.idx.astype(np.int64)
     t1 = frames[:, 0]
     t2 = frames[:, 1]
 
-    def residual(Gw):
+    def residual(Gw):  # block by block of pairs: temporaries of a block's size
         R = np.zeros((n, 3))
-        T = Gw[:, 0, None] * t1[own] + Gw[:, 1, None] * t2[own]  # 3-D gradient weight of pair
-        np.add.at(R, nbr, areas[own, None] * T)
-        np.add.at(R, own, -areas[own, None] * T)
+        for blk, a, b in nb.blocks():
+            T = areas[a, None] * (Gw[blk, 0, None] * t1[a] + Gw[blk, 1, None] * t2[a])
+            for k in range(3):  # A_a times the 3-D gradient weight of the pair, to b and a
+                R[:, k] += (np.bincount(b, T[:, k], minlength=n)
+                            - np.bincount(a, T[:, k], minlength=n))
         R -= B
         return np.stack([np.einsum("nk,nk->n", t1, R), np.einsum("nk,nk->n", t2, R)], axis=1)
 
@@ -343,11 +343,12 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     need = np.flatnonzero(np.max(np.abs(res), axis=1) > tol * scale)
     if len(need) == 0:
         return G, float(np.max(np.abs(res) / scale[:, None]))
-    # active owners: the particles needing a correction (the others keep their weights)
-    mark = np.zeros(n, bool)
-    mark[need] = True
-    pairs = np.flatnonzero(mark[own])
-    a, b = own[pairs], nbr[pairs]
+    # active owners: the particles needing a correction (the others keep their weights); their
+    # pairs are the whole lists ptr[a]:ptr[a+1]
+    counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
+    start = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
+    pairs = start + np.arange(int(counts.sum()), dtype=np.int64)
+    a, b = np.repeat(need.astype(np.int64), counts), nb.idx[pairs].astype(np.int64)
     npv = len(pairs)
     dX = X[b] - X[a]
     xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)], axis=1)
@@ -374,7 +375,11 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         cols.append(2 * col + i)
         vals.append(-np.ones(npv))
     rows = np.concatenate(rows)
-    used, rows = np.unique(rows, return_inverse=True)
+    mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly (no sort)
+    mask[rows] = True
+    used = np.flatnonzero(mask)
+    rows = (np.cumsum(mask) - 1)[rows]
+    del mask
     C = sp.csr_matrix((np.concatenate(vals), (rows, np.concatenate(cols))),
                       shape=(len(used), 2 * npv))
     target = np.zeros(len(used))
@@ -386,7 +391,14 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     S = (C @ sp.diags(w) @ C.T).tocsc()
     if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
         eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
-        lam = spla.spsolve(S + eps * sp.identity(S.shape[0], format="csc"), target)
+        # S is symmetric positive (semi)definite: minimum degree on S + S^T and diagonal
+        # pivots (about 3x less fill than spsolve's COLAMD here: 0.12 s and 0.9 kB per
+        # particle instead of 0.41 s and 3.9 kB on a 250 x 100 plate)
+        lu = spla.splu((S + eps * sp.identity(S.shape[0], format="csc")).tocsc(),
+                       permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        lam = lu.solve(target)
+        del lu
     else:
         d = S.diagonal()
         lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
