@@ -1,7 +1,8 @@
 """Euler column of Lin et al. (2013), Sec. 5.1: post-buckling of a clamped strip.
 
 Runs the explicit SPH shell analysis, prints the critical load against 4 pi^2 EI/L^2 and the
-post-buckling path against the clamped elastica, and writes a CSV and a PNG plot.
+post-buckling path against the clamped elastica and against the extensible, shear-deformable
+(Reissner) beam, and writes a CSV and a PNG plot.
 
     python examples/euler_column.py [--nx 50 --ny 5] [--out results/euler_column]
     python examples/euler_column.py --convergence     # 25x3, 50x5, 100x10
@@ -17,8 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from sphshell.cases import COLUMN_FIELDS, ColumnCase, column_history, euler_column
-from sphshell.verification import (clamped_elastica_load_ratio, critical_load_from_postbuckling,
-                                   timoshenko_critical_load)
+from sphshell.verification import (clamped_column_path, clamped_elastica_load_ratio,
+                                   critical_load_from_postbuckling, timoshenko_critical_load)
 
 HERE = Path(__file__).resolve().parent
 CHECK_SHORTENINGS = (2, 5, 10, 20, 30, 40, 50, 60)
@@ -52,8 +53,10 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
     for d in CHECK_SHORTENINGS:
         i = int(np.argmin(np.abs(D - d)))
         ref = Pe * float(clamped_elastica_load_ratio(D[i] / case.length))
+        beam = float(reissner_beam(case, [D[i]])[0])
         path.append({"end_shortening": float(D[i]), "axial_force": float(P[i]),
-                     "elastica": ref, "error": float(P[i] / ref - 1)})
+                     "elastica": ref, "error": float(P[i] / ref - 1),
+                     "reissner_beam": beam, "error_reissner_beam": float(P[i] / beam - 1)})
     late = D >= 2.0
     ref_all = Pe * clamped_elastica_load_ratio(D[late] / case.length)
     res = {
@@ -74,16 +77,25 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
               f"   (Timoshenko, shear-corrected: {Pt:.1f} N)")
         print(f"  the same fit to the fixed-end reaction (no damping drag): {Pc_fixed:.1f} N, "
               f"error {100 * (Pc_fixed / Pe - 1):+.2f} %")
-        print(" end shortening   axial force   elastica    error")
+        print(" end shortening   axial force   elastica    error   Reissner beam   error")
         for p in path:
             print(f"   {p['end_shortening']:7.2f} mm   {p['axial_force']:9.1f} N  {p['elastica']:9.1f} N"
-                  f"  {100 * p['error']:+6.2f} %")
+                  f"  {100 * p['error']:+6.2f} %   {p['reissner_beam']:9.1f} N  "
+                  f"{100 * p['error_reissner_beam']:+6.2f} %")
         print(f"max |error| vs elastica for 2 <= D <= 60 mm: {100 * res['max_path_error_2_to_60mm']:.2f} %;"
               f" energy balance error <= {100 * res['energy_balance_error_max']:.3f} %;"
               f" max KE/IE after 2 mm {res['kinetic_to_internal_max_after_2mm']:.2e};"
               f" damping dissipation / work {100 * res['damping_over_work']:.2f} %")
         print(f"wall time {total:.1f} s ({wall:.1f} s stepping)")
     return res
+
+
+def reissner_beam(case: ColumnCase, shortening):
+    """Axial force of the column as an extensible, shear-deformable (Reissner) beam."""
+    m = case.material
+    A = case.width * case.thickness
+    return clamped_column_path(case.length, m.E * case.inertia, EA=m.E * A,
+                               kGA=m.shear_factor * m.G * A, shortening=shortening)["load"]
 
 
 def plot(out: Path, cases, case: ColumnCase):
@@ -94,6 +106,9 @@ def plot(out: Path, cases, case: ColumnCase):
     Dg = np.linspace(0, case.shortening, 300)
     ax.plot(Dg, case.euler_load * clamped_elastica_load_ratio(Dg / case.length) / 1e3, "k--",
             label="elastica (exact, inextensible)")
+    Db = np.linspace(1.0, case.shortening, 60)
+    ax.plot(Db, reissner_beam(case, Db) / 1e3, "k-", lw=0.8,
+            label="Reissner beam (extensible, shear-deformable)")
     ref = HERE / "references" / "euler_column_calculix_S8R_100x5.csv"
     if ref.exists():
         c = np.loadtxt(ref, delimiter=",", skiprows=1)

@@ -263,3 +263,15 @@ def test_static_column_with_the_fe_imperfection_within_one_percent_of_calculix(t
     # 2 % target of the issue is not met at 60 mm; CalculiX itself is -1.3 % there)
     el = P[sel] / (21589.8 * clamped_elastica_load_ratio(D[sel] / 200.0)) - 1
     assert np.max(np.abs(el)) < 0.025
+    # against the extensible, shear-deformable (Reissner) beam, whose linear moment-curvature
+    # law is a fair reference while the fibre strains stay moderate (6 % at 30 mm, 9 % at 60):
+    # measured -0.60 / -0.48 / -0.51 / -0.69 / -0.90 % at 2 / 5 / 10 / 20 / 30 mm (w0 / w of the
+    # imperfection is 0.4 % at 2 mm, 0.26 % at 5 mm; CalculiX: -0.25 / -0.12 / -0.11 / -0.22 /
+    # -0.36 %; 100 x 10: -0.57 / -0.42 / -0.39 / -0.44 / -0.53 %)
+    from sphshell.verification import clamped_column_path
+    E, b, h = 210000.0, 10.0, 5.0
+    mid = (D >= 2.0) & (D <= 30.0)
+    beam = clamped_column_path(200.0, E * b * h ** 3 / 12, EA=E * b * h,
+                               kGA=5 / 6 * E / 2.6 * b * h, shortening=D[mid])
+    err_beam = P[mid] / beam["load"] - 1
+    assert np.all(err_beam < 0) and np.max(np.abs(err_beam)) < 0.01

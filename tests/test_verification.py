@@ -114,6 +114,69 @@ def test_clamped_elastica_against_ode(d):
     assert abs(w) == pytest.approx(clamped_elastica_midspan_deflection(d), rel=1e-7)
 
 
+# the column as an extensible, shear-deformable (Reissner) beam
+COL = dict(L=200.0, EI=210000.0 * 10 * 5 ** 3 / 12)
+COL_EA, COL_KGA = 210000.0 * 50, 5 / 6 * 210000.0 / 2.6 * 50
+
+
+def test_reissner_column_inextensible_limit_is_the_elastica():
+    from sphshell.verification import clamped_column_path
+    D = np.array([2.0, 10.0, 60.0, 150.0])
+    r = clamped_column_path(**COL, shortening=D)
+    Pe = euler_critical_load_clamped(210000.0, 10 * 5 ** 3 / 12, 200.0)
+    assert r["load"] == pytest.approx(Pe * clamped_elastica_load_ratio(D / 200.0), rel=1e-10)
+    assert r["deflection"] == pytest.approx(200.0 * clamped_elastica_midspan_deflection(D / 200.0),
+                                            rel=1e-10)
+    assert r["shortening"] == pytest.approx(D, rel=1e-12)
+
+
+def test_reissner_column_bifurcation_load_and_shortening():
+    """At vanishing amplitude: Haringx's load without extension; with it, the root of
+    P (1 + P (1/kGA - 1/EA)) = P_e, reached after the uniform shortening P L / EA."""
+    from sphshell.verification import clamped_column_path
+    Pe = 4 * np.pi ** 2 * COL["EI"] / COL["L"] ** 2
+    r = clamped_column_path(**COL, kGA=COL_KGA, theta_max=1e-5, n=1)
+    assert r["load"][0] == pytest.approx(haringx_critical_load(Pe, COL_KGA), rel=1e-8)
+    r = clamped_column_path(**COL, EA=COL_EA, kGA=COL_KGA, theta_max=1e-5, n=1)
+    c = 1 / COL_KGA - 1 / COL_EA
+    Pc = 2 * Pe / (1 + np.sqrt(1 + 4 * c * Pe))
+    assert r["load"][0] == pytest.approx(Pc, rel=1e-8)
+    assert r["shortening"][0] == pytest.approx(Pc * COL["L"] / COL_EA, rel=1e-6)
+    assert Pc / Pe - 1 == pytest.approx(-0.0043, abs=1e-4)  # the paper's column
+
+
+@pytest.mark.parametrize("d", [5.0, 60.0])
+def test_reissner_column_against_direct_shooting(d):
+    """Integrate Reissner's equations from the clamp, x' = (1+eps) cos - gamma sin,
+    z' = (1+eps) sin + gamma cos, theta' = M / EI, M' = -P z' (eps = -P cos / EA, gamma =
+    P sin / kGA), with the load of clamped_column_path; shoot the clamp moment so that the
+    rotation returns to zero at mid-span; compare shortening and deflection."""
+    from sphshell.verification import clamped_column_path
+    L, EI = COL["L"], COL["EI"]
+    r = clamped_column_path(**COL, EA=COL_EA, kGA=COL_KGA, shortening=[d])
+    P = r["load"][0]
+
+    def rhs(s, y):
+        x, z, th, M = y
+        eps, gam = -P * np.cos(th) / COL_EA, P * np.sin(th) / COL_KGA
+        dz = (1 + eps) * np.sin(th) + gam * np.cos(th)
+        return [(1 + eps) * np.cos(th) - gam * np.sin(th), dz, M / EI, -P * dz]
+
+    def mid_rotation(M0):
+        sol = solve_ivp(rhs, (0, L / 2), [0, 0, 0, M0], method="DOP853", rtol=1e-12, atol=1e-12)
+        return sol.y[2, -1]
+
+    # the clamp moment of the quarter-wave solution: M0 = sqrt(2 EI (f(0) - f(theta_q)))
+    q = r["theta"][0]
+    c = 1 / COL_KGA - 1 / COL_EA
+    f = lambda t: P * np.cos(t) + 0.5 * c * P * P * np.cos(t) ** 2  # noqa: E731
+    M0 = np.sqrt(2 * EI * (f(0) - f(q)))
+    M0 = brentq(mid_rotation, 0.9 * M0, 1.1 * M0, xtol=1e-12 * M0)
+    sol = solve_ivp(rhs, (0, L / 2), [0, 0, 0, M0], method="DOP853", rtol=1e-12, atol=1e-12)
+    assert L - 2 * sol.y[0, -1] == pytest.approx(d, rel=1e-7)
+    assert sol.y[1, -1] == pytest.approx(r["deflection"][0], rel=1e-7)
+
+
 # ---------------------------------------------------------------------------------------------
 # semicircular arch
 # ---------------------------------------------------------------------------------------------

@@ -6,7 +6,8 @@ and chosen by the caller (the examples use mm, N, MPa).
 Contents
 --------
 - Columns: Euler load of a clamped-clamped column, Engesser and Haringx shear corrections,
-  the clamped-clamped elastica (load and mid-span deflection versus end shortening).
+  the clamped-clamped elastica (load and mid-span deflection versus end shortening), and its
+  extensible, shear-deformable (Reissner beam) counterpart, by quadrature.
 - Semicircular clamped arch under a crown point load: symmetric equilibrium path and limit
   point of the geometrically exact (Reissner) planar beam, solved by shooting.
 - Timoshenko cantilever tip deflection, plate buckling stress.
@@ -14,6 +15,8 @@ Contents
 """
 
 from __future__ import annotations
+
+import functools
 
 import numpy as np
 from scipy.integrate import solve_ivp
@@ -26,6 +29,7 @@ __all__ = [
     "haringx_critical_load",
     "clamped_elastica_load_ratio",
     "clamped_elastica_midspan_deflection",
+    "clamped_column_path",
     "semicircular_arch_path",
     "semicircular_arch_limit_load",
     "cantilever_tip_deflection",
@@ -208,6 +212,115 @@ def clamped_elastica_midspan_deflection(delta_over_L):
     # Timoshenko & Gere, Theory of Elastic Stability, Sec. 2.7 (deflection 2k/alpha per half wave)
     w = np.sqrt(m) / K
     return _shape_like(delta_over_L, w)
+
+
+@functools.lru_cache(maxsize=4)
+def _quarter_wave_nodes(n):
+    """Gauss-Legendre nodes and weights on [0, pi/2]."""
+    xg, wg = np.polynomial.legendre.leggauss(n)
+    return 0.25 * np.pi * (xg + 1.0), 0.25 * np.pi * wg
+
+
+def _reissner_quarter_wave(P, theta_q, EI, c, EA_inv, kGA_inv, n=64):
+    """Arc length, axial and lateral projections of one quarter wave of the Reissner column.
+
+    From an inflection point (M = 0, rotation theta_q) to a crest (theta = 0): the rotation
+    obeys EI theta'' = -P sin(theta) (1 + c P cos(theta)), c = 1/kGA - 1/EA, whose first
+    integral is EI theta'^2 / 2 = f(theta) - f(theta_q), f = P cos + c P^2 cos^2 / 2. With
+    theta = theta_q sin(phi) the integrals over phi in [0, pi/2] are regular (Gauss-Legendre).
+    Returns (s, x, z): undeformed length, and the x- and z-extent of the deformed quarter wave.
+    """
+    phi, wq = _quarter_wave_nodes(n)
+    th = theta_q * np.sin(phi)
+    # f(th) - f(theta_q) = (cos th - cos theta_q) (P + c P^2 (cos th + cos theta_q) / 2), with
+    # cos th - cos theta_q = 2 sin((theta_q + th)/2) sin((theta_q - th)/2) and
+    # theta_q - th = 2 theta_q sin^2(pi/4 - phi/2): no cancellation near phi = pi/2
+    half_gap = theta_q * np.sin(0.25 * np.pi - 0.5 * phi) ** 2
+    dcos = 2.0 * np.sin(0.5 * (theta_q + th)) * np.sin(half_gap)
+    g = dcos * (P + 0.5 * c * P * P * (np.cos(th) + np.cos(theta_q)))
+    # d theta / ds = sqrt(2 g / EI); d theta = theta_q cos(phi) d phi; the ratio
+    # cos(phi) / sqrt(sin(half_gap)) stays finite at phi = pi/2
+    ds = theta_q * np.cos(phi) / np.sqrt(2.0 * g / EI)
+    eps = -P * np.cos(th) * EA_inv  # axial strain N / EA, N = -P cos(theta)
+    gam = P * np.sin(th) * kGA_inv  # shear strain Q / kGA, Q = P sin(theta)
+    # Reissner (1972) kinematics: r' = (1 + eps) t + gamma n, t = (cos, sin), n = (-sin, cos)
+    x = (1.0 + eps) * np.cos(th) - gam * np.sin(th)
+    z = (1.0 + eps) * np.sin(th) + gam * np.cos(th)
+    return float(wq @ ds), float(wq @ (x * ds)), float(wq @ (z * ds))
+
+
+def clamped_column_path(L, EI, EA=None, kGA=None, shortening=None, theta_max=None, n=41):
+    """Post-buckling path of the clamped-clamped column as a geometrically exact (Reissner)
+    planar beam: extensible (EA) and shear-deformable (kGA), the extension of the elastica that
+    a shell model of the column should converge to (the inextensible, shear-rigid elastica
+    lies above it: :func:`clamped_elastica_load_ratio`).
+
+    Parameters
+    ----------
+    L, EI : float
+        Length and bending stiffness.
+    EA, kGA : float, optional
+        Axial and shear stiffness; ``None`` means inextensible / shear rigid (then the path is
+        the classical elastica).
+    shortening : array_like, optional
+        End shortenings (beyond the bifurcation) at which to return the path. Default: ``n``
+        points of the rotation at the inflection points up to ``theta_max`` (default 2 rad).
+
+    Returns
+    -------
+    dict of ndarrays: ``shortening``, ``load`` (axial compression P), ``deflection`` (mid-span
+    lateral deflection), ``theta`` (the rotation at the inflection points, L/4 from each end).
+
+    Notes
+    -----
+    The symmetric buckled column is four identical quarter waves (clamp to inflection and
+    inflection to mid-span, mirrored): the axial force is P everywhere and the moment vanishes
+    at the inflection points, so a quarter wave is fixed by P and its rotation theta_q there.
+    For each theta_q, P is the root of quarter length = L/4 (Brent); the end shortening is
+    L - 4 x_q and the mid-span deflection 2 z_q. Linearised, the load at theta_q -> 0 solves
+    P (1 + P (1/kGA - 1/EA)) = 4 pi^2 EI / L^2: Haringx's shear correction (the shear strain
+    is measured on the rotated cross-section, as in a Reissner-Mindlin shell), raised slightly
+    by the extension. Reissner, ZAMP 23 (1972) 795; Bazant & Cedolin, Stability of Structures,
+    Sec. 1.7 (Haringx).
+    """
+    EA_inv = 0.0 if EA is None else 1.0 / EA
+    kGA_inv = 0.0 if kGA is None else 1.0 / kGA
+    c = kGA_inv - EA_inv
+    Pe = 4.0 * np.pi ** 2 * EI / L ** 2
+
+    def load_at(theta_q):
+        def excess(P):
+            return _reissner_quarter_wave(P, theta_q, EI, c, EA_inv, kGA_inv)[0] - 0.25 * L
+        lo, hi = 0.5 * Pe, 2.0 * Pe
+        while excess(hi) > 0.0:  # the quarter wave shortens as P grows
+            hi *= 2.0
+        return brentq(excess, lo, hi, xtol=1e-13 * Pe, rtol=1e-14)
+
+    def state(theta_q):
+        P = load_at(theta_q)
+        _, xq, zq = _reissner_quarter_wave(P, theta_q, EI, c, EA_inv, kGA_inv)
+        return P, L - 4.0 * xq, 2.0 * zq
+
+    if shortening is None:
+        thetas = np.linspace(0.0, 2.0 if theta_max is None else theta_max, n + 1)[1:]
+    else:
+        D = np.atleast_1d(np.asarray(shortening, float))
+        lo_t = 1e-6
+        D_lo = state(lo_t)[1]
+        if np.any(D <= D_lo):
+            raise ValueError(f"shortening must exceed the bifurcation's {D_lo:.6g}")
+        thetas = []
+        for d in D:
+            hi_t = 0.5
+            while state(hi_t)[1] < d:
+                hi_t = min(2.0 * hi_t, 3.0)
+                if hi_t == 3.0 and state(hi_t)[1] < d:
+                    raise ValueError(f"shortening {d} beyond the range of the solver")
+            thetas.append(brentq(lambda q: state(q)[1] - d, lo_t, hi_t, xtol=1e-14))
+        thetas = np.array(thetas)
+    out = np.array([state(q) for q in thetas])
+    return {"shortening": out[:, 1], "load": out[:, 0], "deflection": out[:, 2],
+            "theta": np.asarray(thetas)}
 
 
 # ----------------------------------------------------------------------------------------------
