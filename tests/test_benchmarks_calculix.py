@@ -114,3 +114,37 @@ def test_ccx_runs_buckle_and_nlgeom_on_the_chosen_mesh():
     assert st["increments"] > 20
     assert abs(st["force_at_end_N"] / cc.ELASTICA_60 - 1.0) < 0.02  # 25 524 N
     assert st["midspan_deflection_at_end_mm"] > 50.0
+
+
+def _dynamic_module():
+    spec = importlib.util.spec_from_file_location(
+        "calculix_column_dynamic", ROOT / "benchmarks" / "calculix_column_dynamic.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_dynamic_deck_has_mass_damping_and_the_smooth_ramp():
+    dyn = _dynamic_module()
+    deck = dyn.dynamic_deck(10, 2, 1e-4, 1043.0, points=61)
+    assert "*DENSITY\n7.85e-09" in deck and "*DAMPING, ALPHA=1043, BETA=0" in deck
+    assert "*DYNAMIC, DIRECT\n0.0001, 0.03" in deck and "*STEP, NLGEOM" in deck
+    ramp = [float(v) for s in _section(deck, "*AMPLITUDE") for v in s.split(",")]
+    t, a = ramp[0::2], ramp[1::2]
+    assert len(t) == 61 and t[-1] == pytest.approx(0.03) and a[-1] == pytest.approx(1.0)
+    assert a[30] == pytest.approx(0.5)  # the quintic is symmetric about mid-ramp
+    assert "*DAMPING" not in dyn.dynamic_deck(10, 2, 1e-4, 0.0, points=61)
+
+
+@pytest.mark.skipif(shutil.which("ccx") is None, reason="ccx (calculix-ccx) not installed")
+def test_dynamic_column_overshoots_in_calculix_too(tmp_path):
+    """A coarse, quick version of the reference run: the FE column overshoots the static
+    critical load by more than 50 % at the 30 ms ramp, as the SPH run does (34 kN)."""
+    dyn = _dynamic_module()
+    assert dyn.main(["--nx", "10", "--ny", "2", "--dt", "1e-4", "--points", "61",
+                     "--out", str(tmp_path)]) == 0
+    import numpy as np
+    d = np.loadtxt(tmp_path / "history.csv", delimiter=",", skiprows=1)
+    assert d[-1, 1] == pytest.approx(60.0, rel=1e-6)
+    assert d[:, 2].max() > 1.5 * cc.P_EULER
+    assert d[np.argmax(d[:, 2]), 1] < 1.0  # at the first buckling, below 1 mm

@@ -8,8 +8,13 @@ strict-xfail test below, which will start failing (XPASS) as soon as they are me
 import numpy as np
 import pytest
 
+from pathlib import Path
+
 from sphshell.cases import ColumnCase, column_history, euler_column
 from sphshell.verification import clamped_elastica_load_ratio, critical_load_from_postbuckling
+
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -65,12 +70,38 @@ def test_end_reactions_differ_by_the_damping_drag(column_run):
     assert P_loaded[-1] - P_fixed[-1] == pytest.approx(0.0, abs=1e-3 * P_loaded[-1])
 
 
+def test_column_run_matches_calculix_dynamics(column_run):
+    """The same 30 ms run by CalculiX's implicit nonlinear dynamics (S8R 100 x 5, dt = 2e-5 s,
+    the same ramp, imperfection and mass-proportional damping; examples/references/, made by
+    benchmarks/calculix_column_dynamic.py): the overshoot at the dynamic buckling and the
+    ringing after it are the loading's physics, not the method's. Measured: peak 34 394 N at
+    0.753 mm against CalculiX's 34 506 N at 0.76 mm; over 2-60 mm the loaded-end force differs
+    from CalculiX's at the same time by at most 0.96 % (CalculiX's own dt = 4e-5 run differs
+    from its dt = 2e-5 one by up to 2.9 % in the ringing), while both differ from the static
+    path by up to 28 % at 2 mm."""
+    case, solver, r = column_run
+    ref = np.loadtxt(ROOT / "examples" / "references"
+                     / "euler_column_calculix_S8R_100x5_dynamic_30ms.csv",
+                     delimiter=",", skiprows=1)
+    t, D, P = r[:, 0], r[:, 1], r[:, 2]
+    i, k = int(np.argmax(P)), int(np.argmax(ref[:, 2]))
+    assert P[i] == pytest.approx(ref[k, 2], rel=0.01)
+    assert D[i] == pytest.approx(ref[k, 1], abs=0.05)
+    sel = (D >= 2.0) & (D <= 60.0)
+    err = P[sel] / np.interp(t[sel], ref[:, 0], ref[:, 2]) - 1
+    assert np.max(np.abs(err)) < 0.015
+    # the fixed end as well (it carries no damping drag in either model)
+    err_fixed = r[sel, 12] / np.interp(t[sel], ref[:, 0], ref[:, 3]) - 1
+    assert np.max(np.abs(err_fixed)) < 0.015
+
+
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="not reached yet: the critical load from the loaded-end "
                    "reaction is -0.02 %, but that reaction carries the damping drag (+0.56 % in "
                    "the fitting window); from the fixed-end reaction it is -0.58 %. The path is "
                    "-2.5 % at 60 mm and the force overshoots to 34 kN at the dynamic buckling, "
-                   "ringing until about 8 mm (see the README)")
+                   "ringing until about 8 mm, as CalculiX's dynamics of the same case does (see "
+                   "test_column_run_matches_calculix_dynamics and the README)")
 def test_column_meets_the_issue_targets(column_run):
     case, solver, r = column_run
     for load in (r[:, 2], r[:, 12]):  # loaded-end and fixed-end reactions
