@@ -113,6 +113,11 @@ def plot(out: Path, cases, case: ColumnCase):
     if ref.exists():
         c = np.loadtxt(ref, delimiter=",", skiprows=1)
         ax.plot(c[:, 0], c[:, 1] / 1e3, "g:", label="CalculiX S8R 100x5 (static)")
+    dyn = HERE / "references" / "euler_column_calculix_S8R_100x5_dynamic_30ms.csv"
+    if dyn.exists() and case.duration == 0.03:
+        c = np.loadtxt(dyn, delimiter=",", skiprows=1)
+        ax.plot(c[:, 1], c[:, 2] / 1e3, "--", color="C3", lw=0.9, zorder=3,
+                label="CalculiX S8R 100x5 (dynamic, 30 ms, same damping)")
     for c in cases:
         r = np.loadtxt(out / f"history_{c.nx}x{c.ny}.csv", delimiter=",", skiprows=1)
         ax.plot(r[:, 1], r[:, 2] / 1e3, label=f"sphshell {c.nx}x{c.ny} (explicit)")
