@@ -113,14 +113,12 @@ def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
     # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
-    X = model.positions
     s = np.arange(model.n) % n_first / (n_first - 1)  # 0 at the clamped edge, 1 at the loaded
     rng = np.random.default_rng(12345)
     v = solver.state.v
     v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
     v += 1.0 * rng.standard_normal(v.shape)
     v[clamped] = 0.0
-    del X
     return solver
 
 

@@ -317,11 +317,13 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     a uniform strain and the discrete model is soft there (measured: EA -0.7 % on the 50 x 5
     column, whose linear buckling load was -1.3 %; see the README). This function returns the
     weights G + dG with the smallest change sum_p |dG_p|^2 / w_p (w_p = W_ab A_b) such that
-    the reproduction conditions sum_b dG_ab (x) m_ab = 0 (m: the tangent coordinates, and their
-    quadratic monomials where ``quadratic`` is set) still hold at every particle and R_b = B_b holds in each
-    particle's tangent plane (2 rows per particle). model_from_arrays applies it to nearly
-    flat models only (:func:`_nearly_flat`). Only the weights of the particles where R_b - B_b
-    exceeds tol times their spacing change (on a regular grid: a band along the boundary). Returns (G_new, max residual |R - B| / spacing after).
+    the reproduction conditions sum_b dG_ab (x) m_ab = 0 (m: the tangent coordinates, and
+    their quadratic monomials for the particles where ``quadratic`` is set) still hold at every
+    particle and R_b = B_b holds in each particle's tangent plane (2 rows per particle).
+    model_from_arrays applies it to nearly flat models only (:func:`_nearly_flat`). Only the
+    weights of the particles where R_b - B_b exceeds tol times their spacing change (on a
+    regular grid: a band along the boundary). Returns (G_new, max residual |R - B| / spacing
+    after).
     """
     X = np.asarray(positions, float)
     n = len(X)

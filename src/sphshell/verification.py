@@ -311,11 +311,11 @@ def clamped_column_path(L, EI, EA=None, kGA=None, shortening=None, theta_max=Non
             raise ValueError(f"shortening must exceed the bifurcation's {D_lo:.6g}")
         thetas = []
         for d in D:
-            hi_t = 0.5
-            while state(hi_t)[1] < d:
-                hi_t = min(2.0 * hi_t, 3.0)
-                if hi_t == 3.0 and state(hi_t)[1] < d:
-                    raise ValueError(f"shortening {d} beyond the range of the solver")
+            for hi_t in (0.5, 1.0, 2.0, 3.0):  # rotations at the inflection points (< pi)
+                if state(hi_t)[1] >= d:
+                    break
+            else:
+                raise ValueError(f"shortening {d} beyond the range of the solver")
             thetas.append(brentq(lambda q: state(q)[1] - d, lo_t, hi_t, xtol=1e-14))
         thetas = np.array(thetas)
     out = np.array([state(q) for q in thetas])
