@@ -59,13 +59,14 @@ def cmd_check(args) -> int:
     from .runner import model_summary
     built = _build(args.case)
     settings = built.settings or ExplicitSettings(duration=1.0)
-    solver = ExplicitSolver(built.model, built.conditions, settings)
+    explicit = built.case.analysis == "explicit"
+    # the global time-step estimate (Lanczos on the internal force) only for what is printed
+    solver = ExplicitSolver(built.model, built.conditions, settings, global_estimate=explicit)
     s = model_summary(built, solver)
     print(f"{args.case}: valid ({built.case.name}, {built.case.analysis})")
     print(f"  particles            {s['particles']}")
     print(f"  neighbours/particle  min {s['neighbours_min']}, mean {s['neighbours_mean']:.1f}, "
           f"max {s['neighbours_max']}")
-    explicit = built.case.analysis == "explicit"
     if explicit:
         _print_explicit_estimates(s)
     print(f"  memory               {s['memory_bytes'] / 1e6:.1f} MB")
