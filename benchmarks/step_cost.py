@@ -6,12 +6,13 @@ Builds flat square-ish steel plates of N = 250, 2 500 and 25 000 particles (250 
 transverse force on the opposite edge, and curved shells of the same particle counts:
 cylindrical panels of radius 40 mm = 20 spacings (``--shapes plate cylinder``, the default;
 at most 61 particles along an arc of up to 3 rad, the rest along the axis), as curved as the
-paper's arch (h kappa = 0.065 against its 0.075), so that they get the curved model's weights
-(no integration correction, which is only applied to nearly flat models); and times ``ExplicitSolver.step`` (the whole compiled
-time loop: three neighbour passes of the internal forces, normal filter, velocity update,
-constraints, configuration update, energy accounting) after a warm-up, on 1 thread and on all
-threads (numba.set_num_threads). The plate starts in motion (smooth bending velocity plus a
-small seeded random part) so that the timed steps see a developed state.
+paper's arch (h kappa = 0.065 against its 0.075), so that they get the curved model's
+weights (no integration correction, which is only applied to nearly flat models); and times
+``ExplicitSolver.step`` (the whole compiled time loop: three neighbour passes of the
+internal forces, normal filter, velocity update, constraints, configuration update, energy
+accounting) after a warm-up, on 1 thread and on all threads (numba.set_num_threads). The
+shell starts in motion (smooth bending velocity along the normals plus a small seeded random
+part) so that the timed steps see a developed state.
 
     python benchmarks/step_cost.py            # table
     python benchmarks/step_cost.py --json     # one JSON object
@@ -309,7 +310,8 @@ def main(argv=None):
           f" | {'kB/part':>7} {'kB/part':>7}")
     for r in rows:
         mem = r["peak_bytes_per_particle"]
-        print(f"{r['shape']:>8} {r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | {r['ns_per_pair_1']:>12.1f} "
+        print(f"{r['shape']:>8} {r['n']:>8} {r['pairs']:>9} {r['steps']:>6} | "
+              f"{r['ns_per_pair_1']:>12.1f} "
               f"{r[f'ns_per_pair_{nmax}']:>8.1f} | {r['particle_steps_per_s_1']:>16.3e} "
               f"{r[f'particle_steps_per_s_{nmax}']:>9.3e} | {r['us_per_particle_step_1']:>16.3f} "
               f"{r[f'us_per_particle_step_{nmax}']:>8.3f} | "

@@ -50,13 +50,13 @@ def run(case: ColumnCase, out: Path, quiet=False) -> dict:
     # axial motion (the loaded end does: alpha m v / 2, about 150 N at mid-ramp)
     Pc_fixed, _ = critical_load_from_postbuckling(w, r[:, 12], case.length, case.imperfection)
     path = []
-    for d in CHECK_SHORTENINGS:
-        i = int(np.argmin(np.abs(D - d)))
+    rows = [int(np.argmin(np.abs(D - d))) for d in CHECK_SHORTENINGS]
+    beams = reissner_beam(case, D[rows])  # one solve for all the check points
+    for i, beam in zip(rows, beams):
         ref = Pe * float(clamped_elastica_load_ratio(D[i] / case.length))
-        beam = float(reissner_beam(case, [D[i]])[0])
         path.append({"end_shortening": float(D[i]), "axial_force": float(P[i]),
                      "elastica": ref, "error": float(P[i] / ref - 1),
-                     "reissner_beam": beam, "error_reissner_beam": float(P[i] / beam - 1)})
+                     "reissner_beam": float(beam), "error_reissner_beam": float(P[i] / beam - 1)})
     late = D >= 2.0
     ref_all = Pe * clamped_elastica_load_ratio(D[late] / case.length)
     res = {
