@@ -81,7 +81,8 @@ def main(argv=None):
     ap.add_argument("--probe", required=True, help="SET:COMPONENT")
     ap.add_argument("--scale", type=float, default=1.0)
     ap.add_argument("--reaction", action="store_true")
-    ap.add_argument("--beta", type=float, nargs="+", default=[1.0, 0.1, 0.01, 0.0])
+    ap.add_argument("--beta", nargs="+", default=["1", "0.1", "0.01", "0"],
+                    help="factors, or 'bending': beta_ab = min(1, t_ab^2 / (12 r_ab^2))")
     a = ap.parse_args(argv)
     built = build_case(load_case(a.case), a.case)
     model, c_hg = built.model, _hourglass(built.case)
@@ -102,8 +103,14 @@ def main(argv=None):
     j = int(comp) if j is None else j
     free, held = solver.free, solver.constrained
     print(f"{a.case}: hourglass part of the tangent reproduced to {check:.1e}")
+    tab = 0.5 * (model.thickness[first] + model.thickness[nb.idx])
+    rr = ((model.positions[nb.idx] - model.positions[first]) ** 2).sum(axis=1)
+    bending = np.minimum(1.0, tab * tab / (12.0 * rr))  # D / (C_m t r^2): bending over membrane
     for beta in a.beta:
-        Kb = (K - (1.0 - beta) * Kn).tocsr()
+        if beta == "bending":
+            Kb = (K - B.T @ (sp.diags(k * np.repeat(1.0 - bending, 3)) @ NN) @ B).tocsr()
+        else:
+            Kb = (K - (1.0 - float(beta)) * Kn).tocsr()
         u = np.zeros(5 * model.n)
         u[held] = solver.u_hat[held]
         u[free] = spla.spsolve(Kb[free][:, free].tocsc(),

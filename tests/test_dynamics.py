@@ -35,9 +35,10 @@ def test_free_body_conserves_linear_and_angular_momentum(panel_model):
     assert np.allclose(ang1, ang0, atol=1e-6 * L_scale)
 
 
-def test_checkerboard_perturbation_does_not_grow(steel):
+@pytest.mark.parametrize("normal", ["membrane", "bending"])
+def test_checkerboard_perturbation_does_not_grow(steel, normal):
     g = rectangular_plate(40.0, 40.0, 21, 21)
-    m = model_from_geometry(g, 1.0, steel)
+    m = model_from_geometry(g, 1.0, steel, hourglass_normal=normal)
     edges = np.unique(np.concatenate([g.sets[k] for k in ("x0", "x1", "y0", "y1")]))
     sol = ExplicitSolver(m, [Support(edges, ("clamped",))], ExplicitSettings(duration=1e-3))
     i = np.rint(m.positions[:, 0] / 2.0).astype(int)

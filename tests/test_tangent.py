@@ -105,6 +105,33 @@ def test_tangent_matches_fd_on_deformed_curved_panel(small_panel, hourglass):
     assert np.max(np.abs(K - K.T)) <= 1e-12 * np.max(np.abs(K))
 
 
+@pytest.mark.parametrize("geometry", ["panel", "plate"])
+def test_tangent_with_bending_scaled_hourglass_matches_fd(geometry):
+    """The bending-scaled normal penalty: e_ab . m_ab with the current directors, a rank-one
+    term outside the (x) I_3 structure of the isotropic one (a large coefficient, so that it
+    weighs; without its rank-one part the error was 0.6)."""
+    g = (cylindrical_panel(50.0, 20.0, np.pi / 3, 10, 7) if geometry == "panel"
+         else rectangular_plate(40.0, 12.0, 12, 6))
+    m = model_from_geometry(g, 1.0 if geometry == "panel" else 2.0, STEEL,
+                            hourglass_normal="bending")
+    mech = Mechanics(m, m.mass, m.rotary_inertia, 0.5, 0.0)
+    x, d, R = _deformed(m, du=0.05, dth=0.2)
+    axes = tg.rotation_axes(m, d, R)
+    K = tg.tangent_stiffness(mech, x, d, axes)
+    again = tg.tangent_stiffness(mech, m.positions, m.normals)  # another state, one pattern
+    assert np.array_equal(K.indptr, again.indptr) and np.array_equal(K.indices, again.indices)
+    K = K.toarray()
+    s = float(np.mean(m.spacing))
+    Kfd = _fd_tangent(mech, x, d, axes, 1e-5 * s, 1e-5)
+    err = _block_errors(K, Kfd, m.n)
+    assert max(err.values()) < 1e-6, err  # measured ~7e-11
+    assert np.max(np.abs(K - K.T)) <= 1e-12 * np.max(np.abs(K))
+    iso = model_from_geometry(g, 1.0 if geometry == "panel" else 2.0, STEEL)
+    Kiso = tg.tangent_stiffness(Mechanics(iso, iso.mass, iso.rotary_inertia, 0.5, 0.0), x, d,
+                                axes).toarray()
+    assert _block_errors(Kiso, Kfd, m.n)["tt"] > 0.1  # the option changes the penalty
+
+
 def test_tangent_matches_fd_on_deformed_flat_plate(small_plate):
     m = small_plate
     mech = Mechanics(m, m.mass, m.rotary_inertia, 0.05, 0.0)

@@ -344,6 +344,7 @@ def build_case(case: Case, file) -> BuiltCase:
         model = model_from_geometry(g, case.section.thickness, mat, h_factor=disc.h_factor,
                                     gradient_order=disc.gradient_order,
                                     integration_correction=disc.integration_correction,
+                                    hourglass_normal=disc.hourglass_normal,
                                     source=str(file))
     except ModelError as exc:
         raise CaseError(file, "geometry", str(exc).split(": ", 1)[-1]) from None

@@ -114,6 +114,9 @@ class Discretisation(Strict):
     gradient_order: Literal[1, 2] = 1
     # gradient weights that pass the patch test (integration constraint); false: Eqs. (4)-(5)
     integration_correction: bool = True
+    # hourglass penalty across the surface: as stiff as in-plane ("membrane") or scaled by
+    # the bending rigidity, t^2 / 12 r^2 of it ("bending"; README, pinched hemisphere)
+    hourglass_normal: Literal["membrane", "bending"] = "membrane"
 
 
 # ---------------------------------------------------------------------------- sets

@@ -228,6 +228,11 @@ class Mechanics:
         self.sound_speed = math.sqrt(mat.E / (self.density * (1.0 - mat.nu ** 2)))
 
     @property
+    def hourglass_bend(self) -> float:
+        """1.0 when the penalty's normal part is bending-scaled (Model.hourglass_normal)."""
+        return 1.0 if self.model.hourglass_normal == "bending" else 0.0
+
+    @property
     def khg(self) -> np.ndarray:
         """(npairs,) hourglass pair stiffness (computed on demand, not stored)."""
         return hourglass_pair_stiffness(self.model)
@@ -241,7 +246,7 @@ class Mechanics:
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
                 m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel,
                 m.h, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, self.density,
-                self.hourglass, self.viscosity, self.sound_speed)
+                self.hourglass, self.hourglass_bend, self.viscosity, self.sound_speed)
 
 
 def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
@@ -627,7 +632,8 @@ class ExplicitSolver:
             m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref, m.curvature_ref,
             m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
             mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
-            mech.viscosity, mech.sound_speed, float(s.normal_filter), float(s.damping),
+            mech.hourglass_bend, mech.viscosity, mech.sound_speed, float(s.normal_filter),
+            float(s.damping),
             bool(s.dynamic_relaxation), st.x, st.v, st.R, st.d, st.omega,
             *self.boundary.as_tuple(), *ws.as_tuple())
         self.step_count += int(nsteps)

@@ -260,8 +260,8 @@ def _spline_slope(q, inv_h):
     return SIGMA_2D * inv_h * inv_h * inv_h * (3.0 * b * b - 0.75 * a * a)
 
 
-def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
-                    mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
+def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick, E, nu,
+                    rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     n = x.shape[0]
     cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
     for a in prange(n):
@@ -315,12 +315,29 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E
                                   + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
                 # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
                 k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
-                ke0 = k * e0
-                ke1 = k * e1
-                ke2 = k * e2
-                # energy 1/2 k |e|^2 and force 2 k e: the factors 1/2 and 2 are applied after the
-                # loop (scaling by a power of two is exact, so the sums are the same)
-                energy += k * (e0 * e0 + e1 * e1 + e2 * e2)
+                if hg_bend > 0.0:
+                    # bending-scaled normal part: 1/2 k (|e|^2 - g (e.m)^2), m = (d_a + d_b)/2,
+                    # g = 1 - min(1, t^2 / 12 r^2) (hourglass_normal_reduction); k e becomes
+                    # k (e - g s m), s = e.m, and m adds -k g s e to dPi/dd_a
+                    g = 1.0 - min(1.0, tab * tab / (12.0 * rr_ref))
+                    m0 = 0.5 * (da0 + d[b, 0])
+                    m1 = 0.5 * (da1 + d[b, 1])
+                    m2 = 0.5 * (da2 + d[b, 2])
+                    gs = g * (e0 * m0 + e1 * m1 + e2 * m2)
+                    s0 -= k * gs * e0
+                    s1 -= k * gs * e1
+                    s2 -= k * gs * e2
+                    ke0 = k * (e0 - gs * m0)
+                    ke1 = k * (e1 - gs * m1)
+                    ke2 = k * (e2 - gs * m2)
+                else:
+                    ke0 = k * e0
+                    ke1 = k * e1
+                    ke2 = k * e2
+                # energy 1/2 k e.(e - g s m) and force 2 k (e - g s m): the factors 1/2 and 2 are
+                # applied after the loop (scaling by a power of two is exact, so the sums are
+                # the same)
+                energy += ke0 * e0 + ke1 * e1 + ke2 * e2
                 fx += ke0
                 fy += ke1
                 fz += ke2
@@ -375,16 +392,17 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 _hourglass_pass = _hourglass_serial  # the loop a pass calls; rebound per chain by _variants
 
 
-def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                                rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
+def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area,
+                                thick, E, nu, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
+                                e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
     The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
     viscosity are formed pair by pair from the reference positions, the smoothing lengths and
     the stored kernel values wk (one division per pair, none per approaching pair beyond the
     viscosity's own), not read from per-pair arrays."""
-    _hourglass_pass(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu, rho,
-                    mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    _hourglass_pass(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick, E, nu,
+                    rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
 
 
 _hourglass_and_viscosity = _variants(_hourglass_and_viscosity_py,
@@ -534,14 +552,14 @@ def amplitude(kind, ptr, tt, vv, i, t):
 
 
 def _internal_forces_py(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                        grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_bend, mu_visc,
+                        c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, area, thick, E, nu,
-                            rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick,
+                            E, nu, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
@@ -817,7 +835,7 @@ _energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _v
 
 def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
-                mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
+                hg_bend, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
                 x, v, R, d, omega,
                 trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
                 rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
@@ -881,8 +899,8 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
             acc[3] += np.sum(work)
         t += dt
         internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, mu_visc, c_sound,
-                        grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_bend, mu_visc,
+                        c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau)
     return t
 

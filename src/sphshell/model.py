@@ -49,6 +49,9 @@ DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a spa
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
+HOURGLASS_NORMAL = ("membrane", "bending")  # Model.hourglass_normal
+
+
 class ModelError(ValueError):
     """A particle set that cannot be turned into a valid SPH shell model."""
 
@@ -79,6 +82,9 @@ class Model:
     pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
+    # hourglass penalty on the part of the pair mismatch along the directors: "membrane" (as
+    # stiff as the in-plane part) or "bending" (scaled by t^2 / 12 r^2, kernels._hourglass_loop)
+    hourglass_normal: str = "membrane"
 
     @property
     def n(self) -> int:
@@ -466,7 +472,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
                       cells=None, sets=None, source: str = "model",
                       gradient_order: int = DEFAULT_GRADIENT_ORDER,
-                      integration_correction: bool = True) -> Model:
+                      integration_correction: bool = True,
+                      hourglass_normal: str = "membrane") -> Model:
     """Build a model from plain arrays: any particle set on a mid-surface.
 
     positions (n, 3), normals (n, 3), areas (n,), thickness scalar or (n,). ``spacing``
@@ -474,7 +481,12 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     connectivity, whose boundary edges give the boundary term) and integration_correction,
     the gradient weights are made to satisfy the integration constraint
     (:func:`integration_consistent_weights`); without cells they stay the Eq. (4)-(5) weights.
+    hourglass_normal: "membrane" or "bending", the stiffness of the hourglass penalty across
+    the surface (:attr:`Model.hourglass_normal`).
     """
+    if hourglass_normal not in HOURGLASS_NORMAL:
+        raise ModelError(f"{source}: hourglass_normal must be one of {HOURGLASS_NORMAL}, got "
+                         f"{hourglass_normal!r}")
     X = np.ascontiguousarray(positions, dtype=np.float64)
     n = len(X)
     if X.ndim != 2 or X.shape[1] != 3 or n < 3:
@@ -520,16 +532,19 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
     return Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing, nb,
-                 G, gsum, K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}))
+                 G, gsum, K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}),
+                 hourglass_normal)
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
                         h_factor: float = DEFAULT_H_FACTOR, source: str = "model",
                         gradient_order: int = DEFAULT_GRADIENT_ORDER,
-                        integration_correction: bool = True) -> Model:
+                        integration_correction: bool = True,
+                        hourglass_normal: str = "membrane") -> Model:
     """Build a model from a generator's or a mesh's :class:`SurfaceGeometry`."""
     return model_from_arrays(geometry.positions, geometry.normals, geometry.areas, thickness,
                              material, tangents=geometry.tangents, spacing=geometry.spacing,
                              h_factor=h_factor, cells=geometry.cells, sets=geometry.sets,
                              source=source, gradient_order=gradient_order,
-                             integration_correction=integration_correction)
+                             integration_correction=integration_correction,
+                             hourglass_normal=hourglass_normal)

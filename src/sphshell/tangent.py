@@ -258,11 +258,14 @@ def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, 
 
 
 @njit(cache=True, parallel=True)
-def _hourglass_blocks(ptr, rev, coef, k, Hyd, Hyo):
+def _hourglass_blocks(ptr, rev, coef, k, gs, Hyd, Hyo):
     """Hessian of Pi_hg in y = (x_a, a1_a, a2_a, d_a), scalar blocks acting as (x) I_3:
     diagonal Hyd (n, 4, 4) and, for pair p = (a, b), the block (a, b) in Hyo[p].
 
-    Term (a, b): e = u_F . y_a + u_S . y_b, u_F = (-1, -c_ab/2), u_S = (1, c_ba/2)."""
+    Term (a, b): e = u_F . y_a + u_S . y_b, u_F = (-1, -c_ab/2), u_S = (1, c_ba/2). With the
+    bending-scaled normal part, gs[p] = g_p s_p (s = e.m, m = (d_a + d_b)/2 = w . y, w = (0, 0,
+    0, 1/2) on both) adds the (x) I_3 part -k g s (u w^T + w u^T) of -1/2 k g d2(s^2); the
+    rank-one rest -k g ds ds^T is :func:`_normal_rank_one_rows`."""
     n = ptr.shape[0] - 1
     for a in prange(n):
         uf = np.empty(4)
@@ -283,6 +286,81 @@ def _hourglass_blocks(ptr, rev, coef, k, Hyd, Hyo):
                 for j in range(4):
                     Hyd[a, i, j] += kk * uf[i] * uf[j]
                     Hyo[p, i, j] = kk * uf[i] * us[j]
+            c = 0.5 * kk * gs[p]  # both ordered pairs: s_q u_q = s_p u_p
+            if c != 0.0:
+                for i in range(4):
+                    Hyd[a, i, 3] -= c * uf[i]
+                    Hyd[a, 3, i] -= c * uf[i]
+                    Hyo[p, i, 3] -= c * uf[i]
+                    Hyo[p, 3, i] -= c * us[i]
+
+
+@njit(cache=True, parallel=True)
+def _normal_mismatch(x, d, X, ptr, idx, basis_inv, grad_x, thick, gs, e, mm):
+    """Per ordered pair p = (a, b): the hourglass mismatch e_p (as the time loop forms it),
+    m_p = (d_a + d_b)/2 and gs[p] = g_ab (e . m), g = 1 - min(1, t_ab^2 / 12 r_ab^2)."""
+    n = ptr.shape[0] - 1
+    for a in prange(n):
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            DX = X[b] - X[a]
+            c = basis_inv[a] @ DX
+            r = basis_inv[b] @ DX
+            tab = 0.5 * (thick[a] + thick[b])
+            g = 1.0 - min(1.0, tab * tab / (12.0 * (DX[0] ** 2 + DX[1] ** 2 + DX[2] ** 2)))
+            s = 0.0
+            for i in range(3):
+                e[p, i] = x[b, i] - x[a, i] - 0.5 * (
+                    c[0] * grad_x[a, i, 0] + c[1] * grad_x[a, i, 1] + c[2] * d[a, i]
+                    + r[0] * grad_x[b, i, 0] + r[1] * grad_x[b, i, 1] + r[2] * d[b, i])
+                mm[p, i] = 0.5 * (d[a, i] + d[b, i])
+                s += e[p, i] * mm[p, i]
+            gs[p] = g * s
+
+
+@njit(cache=True)
+def _normal_rank_one_rows(ptr, idx, rev, G, gsum, coef, e, mm, Tv, rows, cols, vals):
+    """COO rows of ds/dq for the pairs a < b (row = pair index p), s = e_p . m_p: the rank-one
+    part -k g ds ds^T of the bending-scaled normal penalty (both ordered pairs: 2 k g). Returns
+    the number of entries written."""
+    n = ptr.shape[0] - 1
+    z = 0
+    for a in range(n):
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            if b <= a:
+                continue
+            c = coef[p]  # pair coordinates in the basis of a; those in b's: -coef[rev]
+            r = coef[rev[p]]  # -[A1 A2 N]_b^-1 (X_b - X_a): the reverse pair's coordinates
+            for side in range(2):
+                if side == 0:
+                    part, sign, q0, q1, q2 = a, -1.0, c[0], c[1], c[2]
+                else:
+                    part, sign, q0, q1, q2 = b, 1.0, -r[0], -r[1], -r[2]
+                # x_part: +-1 from x_b - x_a, +1/2 q . gsum from -1/2 q . grad x_part
+                w = sign + 0.5 * (q0 * gsum[part, 0] + q1 * gsum[part, 1])
+                for i in range(3):
+                    rows[z] = p
+                    cols[z] = 5 * part + i
+                    vals[z] = w * mm[p, i]
+                    z += 1
+                for j in range(ptr[part], ptr[part + 1]):
+                    w = -0.5 * (q0 * G[j, 0] + q1 * G[j, 1])
+                    for i in range(3):
+                        rows[z] = p
+                        cols[z] = 5 * idx[j] + i
+                        vals[z] = w * mm[p, i]
+                        z += 1
+                # d_part: -1/2 q2 m (through e) + 1/2 e (through m), along t_k = e_k x d
+                for k in range(2):
+                    v = 0.0
+                    for i in range(3):
+                        v += (-0.5 * q2 * mm[p, i] + 0.5 * e[p, i]) * Tv[part, k, i]
+                    rows[z] = p
+                    cols[z] = 5 * part + 3 + k
+                    vals[z] = v
+                    z += 1
+    return z
 
 
 @njit(cache=True, parallel=True)
@@ -577,10 +655,18 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     hg = mech.hourglass > 0.0
     rptr2, rcol2, rptr3, rcol3 = _patterns(m)
     nch = _nchunk(n)
+    bending = hg and mech.hourglass_bend > 0.0
     if hg:
         Hyd = np.empty((n, 4, 4))
         Hyo = np.empty((len(nb.idx), 4, 4))
-        _hourglass_blocks(nb.ptr, nb.rev, m.pair_coords, mech.hourglass * mech.khg, Hyd, Hyo)
+        khg = mech.hourglass * mech.khg
+        coef = m.pair_coords
+        gs = np.zeros(len(nb.idx))
+        if bending:
+            e, mm = np.empty((len(nb.idx), 3)), np.empty((len(nb.idx), 3))
+            _normal_mismatch(x, d, m.positions, nb.ptr, nb.idx, m.basis_ref_inverse, ws.grad_x,
+                             m.thickness, gs, e, mm)
+        _hourglass_blocks(nb.ptr, nb.rev, coef, khg, gs, Hyd, Hyo)
         Y = np.empty((len(rcol2), 3))
         _hourglass_stage_a(nch, nb.ptr, nb.idx, m.grad_weights, m.grad_weight_sums, Hyd, Hyo,
                            rptr2, rcol2, Y)
@@ -599,7 +685,71 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
           Hyo, Y, rptr2, rcol2, rptr3, rcol3, indptr, indices, data)
     K = sp.csr_matrix((data, indices, indptr.astype(itype)), shape=(5 * n, 5 * n))
     K.has_sorted_indices = True
+    if bending:
+        K = _with_normal_rank_one(m, K, khg, gs, coef, e, mm, Tv)
     return K, f, axes
+
+
+def _normal_rank_one(m, khg, coef, e, mm, Tv, structural=False):
+    """-sum_{a<b} 2 k g ds ds^T (csr, 5n x 5n), the rank-one part of the bending-scaled normal
+    penalty's Hessian; structural: the same pattern with positive entries (no cancellation)."""
+    nb = m.neighbours
+    owner = nb.owner
+    deg = np.diff(nb.ptr)
+    upper = nb.idx > owner
+    size = int(np.sum(3 * (deg[owner[upper]] + deg[nb.idx[upper]]) + 10))
+    rows, cols = np.empty(size, np.int64), np.empty(size, np.int64)
+    vals = np.empty(size)
+    z = _normal_rank_one_rows(nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, coef,
+                              e, mm, Tv, rows, cols, vals)
+    if structural:
+        vals[:] = 1.0
+    D = sp.csr_matrix((vals[:z], (rows[:z], cols[:z])), shape=(len(nb.idx), 5 * m.n))
+    g = 1.0 - np.minimum(1.0, (0.5 * (m.thickness[owner] + m.thickness[nb.idx])) ** 2
+                         / (12.0 * np.sum((m.positions[nb.idx] - m.positions[owner]) ** 2, 1)))
+    w = np.ones(len(nb.idx)) if structural else -2.0 * khg * g
+    out = (D.T @ sp.diags(w) @ D).tocsr()
+    out.sum_duplicates()
+    out.sort_indices()
+    return out
+
+
+_UNION: dict = {}
+
+
+def _with_normal_rank_one(m, K, khg, gs, coef, e, mm, Tv):
+    """K + the rank-one part, on a pattern that depends on the model only (the union of K's
+    and the rank-one part's structural patterns): the static solver reuses its orderings."""
+    key = id(m)
+    hit = _UNION.get(key)
+    if hit is None or hit[0] is not m.neighbours or hit[1].shape != K.shape:
+        S = _normal_rank_one(m, khg, coef, e, mm, Tv, structural=True)
+        Kp = sp.csr_matrix((np.ones(K.nnz), K.indices, K.indptr), shape=K.shape)
+        U = (Kp + S).tocsr()
+        U.sort_indices()
+        if len(_UNION) >= 8:
+            _UNION.clear()
+        _UNION[key] = hit = (m.neighbours, U)
+    U = hit[1]
+    R = _normal_rank_one(m, khg, coef, e, mm, Tv)
+    data = np.zeros(U.nnz)
+    _scatter_rows(U.indptr, U.indices, K.indptr, K.indices, K.data, data)
+    _scatter_rows(U.indptr, U.indices, R.indptr, R.indices, R.data, data)
+    out = sp.csr_matrix((data, U.indices, U.indptr), shape=K.shape)
+    out.has_sorted_indices = True
+    return out
+
+
+@njit(cache=True)
+def _scatter_rows(uptr, uind, aptr, aind, adata, out):
+    """out (pattern uptr/uind, sorted) += A (sorted, pattern a subset of it), row by row."""
+    for i in range(len(uptr) - 1):
+        s = uptr[i]
+        for j in range(aptr[i], aptr[i + 1]):
+            col = aind[j]
+            while uind[s] != col:
+                s += 1
+            out[s] += adata[j]
 
 
 def tangent_stiffness(mech: Mechanics, x, d, frames_now=None, return_axes: bool = False,
