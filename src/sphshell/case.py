@@ -115,8 +115,9 @@ class Discretisation(Strict):
     # gradient weights that pass the patch test (integration constraint); false: Eqs. (4)-(5)
     integration_correction: bool = True
     # hourglass penalty across the surface: as stiff as in-plane ("membrane") or scaled by
-    # the bending rigidity, t^2 / 12 r^2 of it ("bending"; README, pinched hemisphere)
-    hourglass_normal: Literal["membrane", "bending"] = "membrane"
+    # the bending rigidity, t^2 / 12 r^2 of it ("bending"); "auto": bending with
+    # gradient_order = 2, membrane with first order (README, hourglass control)
+    hourglass_normal: Literal["auto", "membrane", "bending"] = "auto"
 
 
 # ---------------------------------------------------------------------------- sets

@@ -49,7 +49,7 @@ DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a spa
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
-HOURGLASS_NORMAL = ("membrane", "bending")  # Model.hourglass_normal
+HOURGLASS_NORMAL = ("auto", "membrane", "bending")  # "auto": bending with quadratic gradients
 
 
 class ModelError(ValueError):
@@ -83,7 +83,8 @@ class Model:
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
     # hourglass penalty on the part of the pair mismatch along the directors: "membrane" (as
-    # stiff as the in-plane part) or "bending" (scaled by t^2 / 12 r^2, kernels._hourglass_loop)
+    # stiff as the in-plane part) or "bending" (scaled by t^2 / 12 r^2, kernels._hourglass_loop;
+    # model_from_arrays resolves its "auto")
     hourglass_normal: str = "membrane"
 
     @property
@@ -473,7 +474,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
                       cells=None, sets=None, source: str = "model",
                       gradient_order: int = DEFAULT_GRADIENT_ORDER,
                       integration_correction: bool = True,
-                      hourglass_normal: str = "membrane") -> Model:
+                      hourglass_normal: str = "auto") -> Model:
     """Build a model from plain arrays: any particle set on a mid-surface.
 
     positions (n, 3), normals (n, 3), areas (n,), thickness scalar or (n,). ``spacing``
@@ -482,7 +483,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     the gradient weights are made to satisfy the integration constraint
     (:func:`integration_consistent_weights`); without cells they stay the Eq. (4)-(5) weights.
     hourglass_normal: "membrane" or "bending", the stiffness of the hourglass penalty across
-    the surface (:attr:`Model.hourglass_normal`).
+    the surface (:attr:`Model.hourglass_normal`); "auto" (default): "bending" with
+    gradient_order = 2, "membrane" with first-order gradients (README, hourglass control).
     """
     if hourglass_normal not in HOURGLASS_NORMAL:
         raise ModelError(f"{source}: hourglass_normal must be one of {HOURGLASS_NORMAL}, got "
@@ -511,6 +513,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
     _check_correction(eig, X, nb, source)
     quadratic = np.zeros(n, bool)
+    if hourglass_normal == "auto":
+        hourglass_normal = "bending" if gradient_order == 2 else "membrane"
     if gradient_order == 2:
         G, quadratic = _with_quadratic_weights(X, frames, areas, h, nb, G)
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
@@ -540,7 +544,7 @@ def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticM
                         h_factor: float = DEFAULT_H_FACTOR, source: str = "model",
                         gradient_order: int = DEFAULT_GRADIENT_ORDER,
                         integration_correction: bool = True,
-                        hourglass_normal: str = "membrane") -> Model:
+                        hourglass_normal: str = "auto") -> Model:
     """Build a model from a generator's or a mesh's :class:`SurfaceGeometry`."""
     return model_from_arrays(geometry.positions, geometry.normals, geometry.areas, thickness,
                              material, tangents=geometry.tangents, spacing=geometry.spacing,

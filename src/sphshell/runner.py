@@ -40,7 +40,8 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
               + sum(a.nbytes for a in (st.x, st.v, st.R, st.d, st.omega)))
     ts = solver.time_step
     return {
-        "particles": m.n, "neighbours_min": int(counts.min()),
+        "particles": m.n, "hourglass_normal": m.hourglass_normal,
+        "neighbours_min": int(counts.min()),
         "neighbours_mean": float(counts.mean()), "neighbours_max": int(counts.max()),
         "dt": ts.dt, "dt_governing": ts.governing, "dt_membrane": ts.membrane,
         "dt_shear": ts.shear, "dt_rotation": ts.rotation,
@@ -341,7 +342,8 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     hist.close()
     header, data = read_history(out / "history.csv")
     summary = {"case": case.name, "sphshell_version": __version__, "analysis": "static",
-               "units": case.units, "particles": built.model.n, "status": status,
+               "units": case.units, "particles": built.model.n,
+               "hourglass_normal": built.model.hourglass_normal, "status": status,
                "time_column": "load proportionality factor lambda",
                "increments": solver.step_count, "lpf_reached": solver.lpf, "wall_time_s": wall,
                "energies": solver.energies.as_dict(), "plots": [p.model_dump() for p in
@@ -421,8 +423,8 @@ def run_buckle_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
             row = [i + 1, f] + ([f * reference[load_name]] if load_name else [])
             fh.write(",".join(repr(float(v)) for v in row) + "\n")
     summary = {"case": case.name, "sphshell_version": __version__, "analysis": "buckle",
-               "units": case.units, "particles": m.n, "status": "completed",
-               "time_column": "mode number", "wall_time_s": wall,
+               "units": case.units, "particles": m.n, "hourglass_normal": m.hourglass_normal,
+               "status": "completed", "time_column": "mode number", "wall_time_s": wall,
                "buckling_factors": [float(f) for f in res.factors],
                "reference_values": reference, "buckling_load_reference": load_name,
                "buckling_loads": ([float(f * reference[load_name]) for f in res.factors]
