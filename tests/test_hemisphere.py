@@ -1,13 +1,13 @@
 """The pinched hemisphere with an 18 degree hole (examples/pinched_hemisphere.toml), R / t = 250:
-the radial displacement under a load against 0.0924 (Belytschko et al. 1985; MacNeal & Harder
-1985 give 0.094; CalculiX S8R converged 0.09372, examples/references/), in the linear range.
+the radial displacement under a load against CalculiX S8R converged 0.09372
+(examples/references/; Belytschko et al. 1985 give 0.0924, MacNeal & Harder 1985 0.094), in the
+linear range.
 
-Measured (u / 0.0924):
-    gradient_order = 2: 0.601 / 0.885 / 0.962 at 13 x 64 / 19 x 96 / 25 x 128 (spacing
-                        about 24 t / 16 t / 12 t)
-    first order:        0.235 / 0.758
-Both converge towards the reference from below; the first-order model locks (the hourglass
-penalty's bending stiffening, which grows as (spacing / thickness)^2; see the README).
+Measured (u / 0.09372), gradient_order = 2 (its default hourglass_normal "auto" is the
+bending-scaled normal penalty):
+    0.718 / 0.952 / 1.0005 at 13 x 64 / 19 x 96 / 25 x 128 (spacing about 24 t / 16 t / 12 t)
+    with hourglass_normal = "membrane": 0.592 / 0.873 / 0.949 (locking: the penalty's normal
+    part stiffens the bending as (spacing / thickness)^2; see the README)
 """
 
 from pathlib import Path
@@ -17,32 +17,58 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 HEMISPHERE = ROOT / "examples" / "pinched_hemisphere.toml"
-REFERENCE = 0.0924
+CALCULIX = 0.09372
 
 
-def _displacements(run_variant, n_meridian, n_circ, order):
+def _displacements(run_variant, n_meridian, n_circ, order, normal="auto", load=()):
     summary, h = run_variant(HEMISPHERE, [("n_meridian = 25", f"n_meridian = {n_meridian}"),
                                           ("n_circ = 128", f"n_circ = {n_circ}"),
-                                          ("gradient_order = 2", f"gradient_order = {order}")],
-                             f"hemisphere_{n_circ}_{order}")
+                                          ("\ngradient_order = 2\n",
+                                           f"\ngradient_order = {order}\n"
+                                           f"hourglass_normal = \"{normal}\"\n"), *load],
+                             f"hemisphere_{n_circ}_{order}_{normal}_{len(load)}")
     assert summary["status"] == "completed"
+    assert summary["hourglass_normal"] == ("bending" if normal == "auto" and order == 2
+                                           else normal)
     return float(h["radial_displacement"][-1]), float(h["inward_displacement"][-1])
 
 
 def test_coarse_hemisphere_is_symmetric_and_converges(run_variant):
     """13 x 64 and 19 x 96, quadratic weights: the outward and inward displacements under the
     loads agree (the two load pairs are equivalent by symmetry), and refinement moves towards
-    the reference (measured 0.601 and 0.885 of it)."""
+    the reference (measured 0.718 and 0.952 of it)."""
     coarse = _displacements(run_variant, 13, 64, 2)
     fine = _displacements(run_variant, 19, 96, 2)
     for out, inward in (coarse, fine):
         assert out == pytest.approx(inward, rel=2e-3)
-    assert coarse[0] < fine[0] < REFERENCE
-    assert coarse[0] / REFERENCE == pytest.approx(0.601, abs=0.005)
+    assert coarse[0] < fine[0] < CALCULIX
+    assert coarse[0] / CALCULIX == pytest.approx(0.718, abs=0.005)
+    assert fine[0] / CALCULIX == pytest.approx(0.952, abs=0.005)
+
+
+def test_membrane_scaled_normal_penalty_locks(run_variant):
+    """The isotropic penalty (the normal part as stiff as the in-plane one) on the same model:
+    stiffer by a sixth at 13 x 64 (measured 0.592 of the reference against 0.718)."""
+    locked = _displacements(run_variant, 13, 64, 2, "membrane")[0]
+    assert locked / CALCULIX == pytest.approx(0.592, abs=0.005)
+
+
+def test_tiny_load_converges_to_the_same_linear_answer(run_variant):
+    """At 1/10 000 of the load the residual's roundoff floor (total Lagrangian forces from
+    absolute positions: about 2e-9 here) lies above force_tolerance times the load (2e-10):
+    Newton accepts the floor instead of iterating for ever (it did), and the answer is the
+    linear one (the 1/1000 run's to 3e-6)."""
+    base = _displacements(run_variant, 13, 64, 2)[0]
+    tiny = _displacements(run_variant, 13, 64, 2, load=[("0.002", "0.0002"),
+                                                        ("scale = 1000.0", "scale = 10000.0")])
+    assert tiny[0] == pytest.approx(base, rel=1e-5)
 
 
 @pytest.mark.slow
-def test_hemisphere_example_within_four_percent(run_variant):
+def test_hemisphere_example_matches_calculix(run_variant):
     out, inward = _displacements(run_variant, 25, 128, 2)
-    assert out / REFERENCE == pytest.approx(0.962, abs=0.003)  # what the example measures
-    assert out == pytest.approx(inward, rel=1e-3)
+    assert out / CALCULIX == pytest.approx(1.0005, abs=0.003)  # what the example measures
+    assert abs(out / CALCULIX - 1) < 0.01
+    # the load pairs are equivalent by symmetry; the discrete model's 90 degree asymmetry is
+    # 0.23 % here (0.09 % with the membrane-scaled penalty, 0.04 % at 13 x 64)
+    assert out == pytest.approx(inward, rel=3e-3)

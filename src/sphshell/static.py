@@ -67,7 +67,7 @@ class StaticSettings:
     newton: str = "modified"  # "modified": keep the factorised tangent while the residual
     #                           falls fast enough (refactor_ratio), "full": refactor every iteration
     refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1|
-    force_tolerance: float = 1e-6  # |g| <= tol * max(|reactions|, |f_hat|, 1)
+    force_tolerance: float = 1e-6  # |g| <= tol * max(|f_int|, |f_hat|) (or its roundoff floor)
     displacement_tolerance: float = 1e-8  # |du| <= tol * |Delta u|
     min_arc_fraction: float = 1e-4  # smallest ds relative to the first one before giving up
     max_arc_factor: float = 8.0  # largest ds relative to the first one
@@ -232,6 +232,13 @@ class StaticSolver:
         P = self.prescribed  # |u_hat_P|^2 in the weighted norm of the arc length
         self.prescribed_norm2 = float(np.sum(self.weight[P] * self.u_hat[P] ** 2))
         self._refresh()
+        # roundoff floor of the residual: the total Lagrangian forces are formed from absolute
+        # positions, so they carry an error of about eps |x| K_ii (moments: eps |x| K_rr / L_c);
+        # measured 0.3 of it on the pinched hemisphere at 1/10 000 of its load, where
+        # force_tolerance * |f| was 10 times below it and Newton could never converge
+        diag = np.abs(self.K.diagonal()).reshape(n, 5)
+        self.force_floor = (4.0 * np.finfo(float).eps * float(np.max(np.abs(model.positions)))
+                            * max(float(diag[:, :3].max()), float(diag[:, 3:].max()) / Lc))
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
         check_supported(self._Kff(), self.free, n)
 
@@ -575,8 +582,10 @@ class StaticSolver:
             gn = float(np.max(np.abs(self.residual()))) if self.free.any() else 0.0
             un = math.sqrt(float(np.sum(w * step ** 2)))
             Un = math.sqrt(float(np.sum(w * Du ** 2))) or 1.0
-            if gn <= s.force_tolerance * scale_f and un <= max(s.displacement_tolerance * Un,
-                                                                1e-14):
+            # at the roundoff floor of the residual the corrections are noise: accept them
+            floor = gn <= self.force_floor
+            if (gn <= max(s.force_tolerance * scale_f, self.force_floor)
+                    and (floor or un <= max(s.displacement_tolerance * Un, 1e-14))):
                 if not fixed_lpf and self._left_the_path(Du, Dl, *predictor):
                     return False, it, prev  # converged elsewhere: cut the step
                 if not self.tangent_current:
