@@ -10,8 +10,10 @@ against the tangent's own hourglass part, K(c) - K(0), to round-off). The script
 K u = f on the free degrees of freedom with the case's loads and prescribed motions (lambda = 1
 of the case, linear) and prints one history-like quantity per beta.
 
-It is a study, not the solver: the compiled forces and the tangent of sphshell keep the
-isotropic penalty. Measured (README, "Pinched hemisphere"): with quadratic gradients and beta =
+It was a study before the solver had the bending-scaled penalty (``hourglass_normal =
+"bending"``, N_ab replaced by the directors (d_a + d_b)/2); ``--beta bending`` now reproduces
+that option's linear answer (tests/test_benchmark_smoke.py), and the study always starts from
+the isotropic penalty, whatever the case file says. Measured (README, "Pinched hemisphere"): with quadratic gradients and beta =
 0 the pinched hemisphere at 25 x 128 gives 1.0007 of CalculiX (isotropic penalty: 0.949), the
 Scordelis-Lo roof at 21 x 25 0.9815 (0.948); with first-order gradients the rolled strip's end
 moment goes from 1.054 to 1.005, but the roof gets more flexible (1.093 -> 1.208).
@@ -84,7 +86,9 @@ def main(argv=None):
     ap.add_argument("--beta", nargs="+", default=["1", "0.1", "0.01", "0"],
                     help="factors, or 'bending': beta_ab = min(1, t_ab^2 / (12 r_ab^2))")
     a = ap.parse_args(argv)
-    built = build_case(load_case(a.case), a.case)
+    case = load_case(a.case)
+    case.discretisation.hourglass_normal = "membrane"  # the study starts from the isotropic one
+    built = build_case(case, a.case)
     model, c_hg = built.model, _hourglass(built.case)
     solver = StaticSolver(model, built.conditions, StaticSettings(hourglass=c_hg))
     K = solver.K.tocsr()
@@ -117,7 +121,7 @@ def main(argv=None):
                                solver.f_hat[free] - Kb[free][:, held] @ u[held])
         q = (Kb @ u if a.reaction else u).reshape(-1, 5)[members, j]
         value = (q.sum() if a.reaction else q.mean()) * a.scale
-        print(f"beta = {beta:g}: {a.probe} = {value:.6g}")
+        print(f"beta = {beta}: {a.probe} = {value:.6g}")
 
 
 if __name__ == "__main__":

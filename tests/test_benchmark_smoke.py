@@ -35,7 +35,9 @@ def test_arch_static_variant_is_a_valid_static_case(tmp_path):
 
 def test_hourglass_normal_scaling_study_reproduces_the_tangent(tmp_path):
     """benchmarks/hourglass_normal_scaling.py on a coarse roof: its pair-by-pair hourglass map
-    reproduces the tangent's hourglass part, and beta = 1 is sphshell's own linear answer."""
+    reproduces the tangent's hourglass part, beta = 1 is sphshell's own linear answer with the
+    isotropic penalty and beta = t^2/12r^2 the one with hourglass_normal = "bending" (the
+    solver's compiled penalty and tangent against the study's independent linear algebra)."""
     import numpy as np
     import pytest
 
@@ -48,11 +50,16 @@ def test_hourglass_normal_scaling_study_reproduces_the_tangent(tmp_path):
     case.write_text(text.replace("n_arc = 41", "n_arc = 9").replace("n_axial = 49", "n_axial = 11"))
     r = subprocess.run([sys.executable, str(root / "benchmarks" / "hourglass_normal_scaling.py"),
                         str(case), "--probe", "free_edge_middle:ux", "--scale", "-1000",
-                        "--beta", "1", "0"], capture_output=True, text=True)
+                        "--beta", "1", "0", "bending"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     lines = r.stdout.splitlines()
     assert float(lines[0].split("reproduced to ")[1]) < 1e-10
-    beta1 = float(lines[1].split("= ")[-1])
-    run_analysis(build_case(load_case(case), case), tmp_path / "out", progress=False)
-    h = np.genfromtxt(tmp_path / "out" / "history.csv", delimiter=",", names=True)
-    assert beta1 == pytest.approx(float(h["free_edge_deflection"][-1]), rel=1e-3)
+    beta1, beta0, bending = (float(line.split("= ")[-1]) for line in lines[1:4])
+    for normal, expected in (("membrane", beta1), ("bending", bending)):
+        variant = tmp_path / f"roof_{normal}.toml"
+        variant.write_text(case.read_text().replace(
+            "gradient_order = 2\n", f'gradient_order = 2\nhourglass_normal = "{normal}"\n'))
+        run_analysis(build_case(load_case(variant), variant), tmp_path / normal, progress=False)
+        h = np.genfromtxt(tmp_path / normal / "history.csv", delimiter=",", names=True)
+        assert expected == pytest.approx(float(h["free_edge_deflection"][-1]), rel=1e-3)
+    assert abs(bending / beta1 - 1) > 0.01 and abs(bending / beta0 - 1) > 1e-4

@@ -208,3 +208,7 @@ def test_warning_for_a_thin_shell_with_first_order_gradients(tmp_path):
     data["discretisation"] = {"gradient_order": 2}
     built = build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
     assert not any("gradient_order = 2" in w for w in built.warnings)
+    data["discretisation"] = {"gradient_order": 2, "hourglass_normal": "membrane"}
+    built = build_case(validate_case(data, "t.toml"), tmp_path / "t.toml")
+    assert built.model.hourglass_normal == "membrane"
+    assert any('hourglass_normal = "membrane"' in w for w in built.warnings)

@@ -407,6 +407,11 @@ class StaticSolver:
                 # with a fresh tangent every iteration before cutting it
                 self.restore(snap)
                 ok, iters, step = self._increment(ds, prev, modified=False)
+            if ok and self.lpf > s.lpf_max + 1e-12:
+                # the arc-length corrections carried lambda past its end: land on lpf_max
+                # (by Newton at fixed lambda) from the same start instead
+                self.restore(snap)
+                ok, iters, step = self._increment(ds, prev, land=True)
             if not ok:
                 self.restore(snap)
                 ds *= 0.5
@@ -492,8 +497,9 @@ class StaticSolver:
             return True
         return up > 0 and not np.any(self.f_hat) and abs(Dl - dl_pred) > abs(dl_pred)
 
-    def _increment(self, ds, prev, modified: bool | None = None):
-        """One converged increment of arc length ds (or of lambda for Newton control).
+    def _increment(self, ds, prev, modified: bool | None = None, land: bool = False):
+        """One converged increment of arc length ds (or of lambda for Newton control; land: of
+        lambda up to lpf_max, by Newton at fixed lambda).
 
         Returns (converged, iterations, (Du, Dlambda)). The predictor uses the factorised tangent
         of the start state; corrections are Newton iterations which, with newton = "modified",
@@ -511,8 +517,10 @@ class StaticSolver:
         q = self._load_vector()
         du_t = lu.solve(q)
         ext_start, u_start = self._external(), self.u_total.copy()
-        fixed_lpf = s.method == "newton"
-        if fixed_lpf:
+        fixed_lpf = s.method == "newton" or land
+        if land:
+            dl = s.lpf_max - self.lpf
+        elif fixed_lpf:
             dl = min(s.initial_increment, s.lpf_max - self.lpf)
         else:
             dl = ds / math.sqrt(self._norm2(du_t, 1.0))
