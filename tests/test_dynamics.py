@@ -35,7 +35,7 @@ def test_free_body_conserves_linear_and_angular_momentum(panel_model):
     assert np.allclose(ang1, ang0, atol=1e-6 * L_scale)
 
 
-@pytest.mark.parametrize("normal", ["membrane", "bending"])
+@pytest.mark.parametrize("normal", ["membrane", "bending", "director"])
 def test_checkerboard_perturbation_does_not_grow(steel, normal):
     g = rectangular_plate(40.0, 40.0, 21, 21)
     m = model_from_geometry(g, 1.0, steel, hourglass_normal=normal)

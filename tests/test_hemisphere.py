@@ -4,10 +4,12 @@ the radial displacement under a load against CalculiX S8R converged 0.09372
 linear range.
 
 Measured (u / 0.09372), gradient_order = 2 (its default hourglass_normal "auto" is the
-bending-scaled normal penalty):
-    0.718 / 0.952 / 1.0005 at 13 x 64 / 19 x 96 / 25 x 128 (spacing about 24 t / 16 t / 12 t)
+"director" penalty: the chord's mismatch with the mean director across the surface):
+    0.644 / 0.903 / 0.967 at 13 x 64 / 19 x 96 / 25 x 128 (spacing about 24 t / 16 t / 12 t)
     with hourglass_normal = "membrane": 0.592 / 0.873 / 0.949 (locking: the penalty's normal
-    part stiffens the bending as (spacing / thickness)^2; see the README)
+    part stiffens the bending as (spacing / thickness)^2; see the README); "bending":
+    0.718 / 0.952 / 1.0005 (but it lets a point load on a flat or shallow shell punch a
+    spike, tests/test_hinged_roof.py)
 """
 
 from pathlib import Path
@@ -28,7 +30,7 @@ def _displacements(run_variant, n_meridian, n_circ, order, normal="auto", load=(
                                            f"hourglass_normal = \"{normal}\"\n"), *load],
                              f"hemisphere_{n_circ}_{order}_{normal}_{len(load)}")
     assert summary["status"] == "completed"
-    assert summary["hourglass_normal"] == ("bending" if normal == "auto" and order == 2
+    assert summary["hourglass_normal"] == ("director" if normal == "auto" and order == 2
                                            else normal)
     return float(h["radial_displacement"][-1]), float(h["inward_displacement"][-1])
 
@@ -36,19 +38,19 @@ def _displacements(run_variant, n_meridian, n_circ, order, normal="auto", load=(
 def test_coarse_hemisphere_is_symmetric_and_converges(run_variant):
     """13 x 64 and 19 x 96, quadratic weights: the outward and inward displacements under the
     loads agree (the two load pairs are equivalent by symmetry), and refinement moves towards
-    the reference (measured 0.718 and 0.952 of it)."""
+    the reference (measured 0.644 and 0.903 of it)."""
     coarse = _displacements(run_variant, 13, 64, 2)
     fine = _displacements(run_variant, 19, 96, 2)
     for out, inward in (coarse, fine):
         assert out == pytest.approx(inward, rel=2e-3)
     assert coarse[0] < fine[0] < CALCULIX
-    assert coarse[0] / CALCULIX == pytest.approx(0.718, abs=0.005)
-    assert fine[0] / CALCULIX == pytest.approx(0.952, abs=0.005)
+    assert coarse[0] / CALCULIX == pytest.approx(0.644, abs=0.005)
+    assert fine[0] / CALCULIX == pytest.approx(0.903, abs=0.005)
 
 
 def test_membrane_scaled_normal_penalty_locks(run_variant):
     """The isotropic penalty (the normal part as stiff as the in-plane one) on the same model:
-    stiffer by a sixth at 13 x 64 (measured 0.592 of the reference against 0.718)."""
+    stiffer at 13 x 64 (measured 0.592 of the reference against 0.644; "bending" 0.718)."""
     locked = _displacements(run_variant, 13, 64, 2, "membrane")[0]
     assert locked / CALCULIX == pytest.approx(0.592, abs=0.005)
 
@@ -65,10 +67,10 @@ def test_tiny_load_converges_to_the_same_linear_answer(run_variant):
 
 
 @pytest.mark.slow
-def test_hemisphere_example_matches_calculix(run_variant):
+def test_hemisphere_example_against_calculix(run_variant):
     out, inward = _displacements(run_variant, 25, 128, 2)
-    assert out / CALCULIX == pytest.approx(1.0005, abs=0.003)  # what the example measures
-    assert abs(out / CALCULIX - 1) < 0.01
+    assert out / CALCULIX == pytest.approx(0.967, abs=0.003)  # what the example measures
+    assert abs(out / CALCULIX - 1) < 0.04
     # the load pairs are equivalent by symmetry; the discrete model's 90 degree asymmetry is
     # 0.23 % here (0.09 % with the membrane-scaled penalty, 0.04 % at 13 x 64)
     assert out == pytest.approx(inward, rel=3e-3)

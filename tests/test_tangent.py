@@ -105,15 +105,17 @@ def test_tangent_matches_fd_on_deformed_curved_panel(small_panel, hourglass):
     assert np.max(np.abs(K - K.T)) <= 1e-12 * np.max(np.abs(K))
 
 
+@pytest.mark.parametrize("normal", ["bending", "director"])
 @pytest.mark.parametrize("geometry", ["panel", "plate"])
-def test_tangent_with_bending_scaled_hourglass_matches_fd(geometry):
-    """The bending-scaled normal penalty: e_ab . m_ab with the current directors, a rank-one
-    term outside the (x) I_3 structure of the isotropic one (a large coefficient, so that it
-    weighs; without its rank-one part the error was 0.6)."""
+def test_tangent_with_anisotropic_hourglass_matches_fd(geometry, normal):
+    """The normal penalties "bending" (e_ab . m_ab, m the mean current director, scaled) and
+    "director" (that part removed, the chord (x_b - x_a) . m penalised instead): rank-one terms
+    outside the (x) I_3 structure of the isotropic one (a large coefficient, so that they
+    weigh; without the rank-one parts the error was 0.6 / 0.4)."""
     g = (cylindrical_panel(50.0, 20.0, np.pi / 3, 10, 7) if geometry == "panel"
          else rectangular_plate(40.0, 12.0, 12, 6))
     m = model_from_geometry(g, 1.0 if geometry == "panel" else 2.0, STEEL,
-                            hourglass_normal="bending")
+                            hourglass_normal=normal)
     mech = Mechanics(m, m.mass, m.rotary_inertia, 0.5, 0.0)
     x, d, R = _deformed(m, du=0.05, dth=0.2)
     axes = tg.rotation_axes(m, d, R)

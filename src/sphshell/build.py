@@ -55,14 +55,14 @@ def physical_warnings(case: Case, model: Model) -> list[str]:
                    f"gradients the hourglass penalty stiffens the bending of so thin a shell "
                    f"(measured: +5.4 % end moment of a strip at 2.5 t, 0.75 of the pinched "
                    f"hemisphere's deflection at 12 t); consider [discretisation] "
-                   f"gradient_order = 2 (with its bending-scaled penalty: 1.0005 of the "
+                   f"gradient_order = 2 (with its director-based penalty: 0.967 of the "
                    f"hemisphere's reference) or finer particles (README, hourglass control "
                    f"across the surface)")
     elif model.hourglass_normal == "membrane" and ratio > THIN_SPACING_RATIO:
         out.append(f"the particle spacing is {ratio:.1f} x the thickness: "
                    f"hourglass_normal = \"membrane\" stiffens the bending of so thin a shell "
-                   f"(0.949 of the pinched hemisphere's reference at 12 t, against 1.0005 with "
-                   f"\"bending\", the default of gradient_order = 2)")
+                   f"(0.949 of the pinched hemisphere's reference at 12 t, against 0.967 with "
+                   f"\"director\", the default of gradient_order = 2)")
     D = model.normal_grad_ref
     curv = np.sqrt(np.max(np.sum(D ** 2, axis=(1, 2))) / 2.0)
     if curv > 0 and t * curv > 0.2:

@@ -114,10 +114,11 @@ class Discretisation(Strict):
     gradient_order: Literal[1, 2] = 1
     # gradient weights that pass the patch test (integration constraint); false: Eqs. (4)-(5)
     integration_correction: bool = True
-    # hourglass penalty across the surface: as stiff as in-plane ("membrane") or scaled by
-    # the bending rigidity, t^2 / 12 r^2 of it ("bending"); "auto": bending with
-    # gradient_order = 2, membrane with first order (README, hourglass control)
-    hourglass_normal: Literal["auto", "membrane", "bending"] = "auto"
+    # hourglass penalty across the surface: as stiff as in-plane ("membrane"), scaled by the
+    # bending rigidity, t^2 / 12 r^2 of it ("bending"), or the chord's mismatch with the mean
+    # director ("director"); "auto": director with gradient_order = 2, membrane with first
+    # order (README, hourglass control across the surface)
+    hourglass_normal: Literal["auto", "membrane", "bending", "director"] = "auto"
 
 
 # ---------------------------------------------------------------------------- sets

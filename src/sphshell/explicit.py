@@ -205,6 +205,9 @@ def hourglass_pair_stiffness(model: Model) -> np.ndarray:
     return out
 
 
+HOURGLASS_NORMAL_CODE = {"membrane": 0, "bending": 1, "director": 2}
+
+
 @dataclass
 class Mechanics:
     """Everything the compiled force function needs: model arrays and settings.
@@ -228,9 +231,10 @@ class Mechanics:
         self.sound_speed = math.sqrt(mat.E / (self.density * (1.0 - mat.nu ** 2)))
 
     @property
-    def hourglass_bend(self) -> float:
-        """1.0 when the penalty's normal part is bending-scaled (Model.hourglass_normal)."""
-        return 1.0 if self.model.hourglass_normal == "bending" else 0.0
+    def hourglass_mode(self) -> float:
+        """The penalty's normal part (Model.hourglass_normal) as the compiled loops take it:
+        0 membrane, 1 bending, 2 director."""
+        return float(HOURGLASS_NORMAL_CODE[self.model.hourglass_normal])
 
     @property
     def khg(self) -> np.ndarray:
@@ -246,7 +250,7 @@ class Mechanics:
         return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
                 m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel,
                 m.h, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, self.density,
-                self.hourglass, self.hourglass_bend, self.viscosity, self.sound_speed)
+                self.hourglass, self.hourglass_mode, self.viscosity, self.sound_speed)
 
 
 def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
@@ -266,7 +270,8 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
     numba.set_num_threads(int(threads or default_threads(n)))
     try:
         kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                                np.ascontiguousarray(d, float), mech.model.positions, *a,
+                                np.ascontiguousarray(d, float), mech.model.positions,
+                                mech.model.normals, *a,
                                 ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
                                 ws.strains, ws.energy, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
     finally:
@@ -632,7 +637,7 @@ class ExplicitSolver:
             m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref, m.curvature_ref,
             m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
             mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
-            mech.hourglass_bend, mech.viscosity, mech.sound_speed, float(s.normal_filter),
+            mech.hourglass_mode, mech.viscosity, mech.sound_speed, float(s.normal_filter),
             float(s.damping),
             bool(s.dynamic_relaxation), st.x, st.v, st.R, st.d, st.omega,
             *self.boundary.as_tuple(), *ws.as_tuple())

@@ -260,10 +260,11 @@ def _spline_slope(q, inv_h):
     return SIGMA_2D * inv_h * inv_h * inv_h * (3.0 * b * b - 0.75 * a * a)
 
 
-def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick, E, nu,
-                    rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
+def _hourglass_loop(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area, thick, E,
+                    nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     n = x.shape[0]
     cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
+    shear_ratio = kshear * (1.0 - nu) / 2.0  # kappa G t / C_m: the chord penalty's rigidity
     for a in prange(n):
         fx = fy = fz = 0.0
         vx = vy = vz = 0.0
@@ -315,11 +316,17 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area,
                                   + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
                 # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
                 k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
-                if hg_bend > 0.0:
-                    # bending-scaled normal part: 1/2 k (|e|^2 - g (e.m)^2), m = (d_a + d_b)/2,
-                    # g = 1 - min(1, t^2 / 12 r^2) (hourglass_normal_reduction); k e becomes
-                    # k (e - g s m), s = e.m, and m adds -k g s e to dPi/dd_a
-                    g = 1.0 - min(1.0, tab * tab / (12.0 * rr_ref))
+                if hg_normal > 0.0:
+                    # normal part of e along m = (d_a + d_b)/2: scaled by the bending rigidity,
+                    # 1/2 k (|e|^2 - g (e.m)^2), g = 1 - min(1, t^2 / 12 r^2) ("bending"), or
+                    # removed (g = 1) and replaced by the chord's mismatch with the directors,
+                    # c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with the shear rigidity
+                    # ("director", hourglass_normal_energy); k e becomes k (e - g s m), s = e.m,
+                    # and m adds -k g s e to dPi/dd_a
+                    if hg_normal == 1.0:
+                        g = 1.0 - min(1.0, tab * tab / (12.0 * rr_ref))
+                    else:
+                        g = 1.0
                     m0 = 0.5 * (da0 + d[b, 0])
                     m1 = 0.5 * (da1 + d[b, 1])
                     m2 = 0.5 * (da2 + d[b, 2])
@@ -330,6 +337,18 @@ def _hourglass_loop(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area,
                     ke0 = k * (e0 - gs * m0)
                     ke1 = k * (e1 - gs * m1)
                     ke2 = k * (e2 - gs * m2)
+                    if hg_normal == 2.0:
+                        kn = k * shear_ratio
+                        cn = (dx0 * m0 + dx1 * m1 + dx2 * m2) - 0.5 * (
+                            DX0 * (N0[a, 0] + N0[b, 0]) + DX1 * (N0[a, 1] + N0[b, 1])
+                            + DX2 * (N0[a, 2] + N0[b, 2]))
+                        fx += kn * cn * m0  # force on a (x 2 after the loop): k_n c m
+                        fy += kn * cn * m1
+                        fz += kn * cn * m2
+                        s0 += kn * cn * dx0  # dPi/dd_a, both ordered pairs: k_n c (x_b - x_a)
+                        s1 += kn * cn * dx1
+                        s2 += kn * cn * dx2
+                        energy += kn * cn * cn
                 else:
                     ke0 = k * e0
                     ke1 = k * e1
@@ -392,8 +411,8 @@ _hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
 _hourglass_pass = _hourglass_serial  # the loop a pass calls; rebound per chain by _variants
 
 
-def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area,
-                                thick, E, nu, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
+def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
+                                area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
                                 e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
@@ -401,8 +420,8 @@ def _hourglass_and_viscosity_py(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg
     viscosity are formed pair by pair from the reference positions, the smoothing lengths and
     the stored kernel values wk (one division per pair, none per approaching pair beyond the
     viscosity's own), not read from per-pair arrays."""
-    _hourglass_pass(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick, E, nu,
-                    rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    _hourglass_pass(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area, thick, E,
+                    nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
 
 
 _hourglass_and_viscosity = _variants(_hourglass_and_viscosity_py,
@@ -551,15 +570,15 @@ def amplitude(kind, ptr, tt, vv, i, t):
     return vv[j] + (vv[j + 1] - vv[j]) * s
 
 
-def _internal_forces_py(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_bend, mu_visc,
+def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal, mu_visc,
                         c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, ptr, idx, basis_inv, wk, h, c_hg, hg_bend, area, thick,
-                            E, nu, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    hourglass_and_viscosity(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area,
+                            thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
@@ -835,7 +854,7 @@ _energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _v
 
 def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
-                hg_bend, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
+                hg_normal, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
                 x, v, R, d, omega,
                 trans_mode, pt_p, pt_c, pt_val, pt_amp, rot_mode, rot_p, rot_axes, rot_naxes,
                 rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
@@ -898,8 +917,8 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
-        internal_forces(x, v, d, X, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_bend, mu_visc,
+        internal_forces(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal, mu_visc,
                         c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau)
     return t

@@ -49,7 +49,7 @@ DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a spa
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
-HOURGLASS_NORMAL = ("auto", "membrane", "bending")  # "auto": bending with quadratic gradients
+HOURGLASS_NORMAL = ("auto", "membrane", "bending", "director")  # auto: model_from_arrays
 
 
 class ModelError(ValueError):
@@ -83,8 +83,9 @@ class Model:
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
     # hourglass penalty on the part of the pair mismatch along the directors: "membrane" (as
-    # stiff as the in-plane part) or "bending" (scaled by t^2 / 12 r^2, kernels._hourglass_loop;
-    # model_from_arrays resolves its "auto")
+    # stiff as the in-plane part), "bending" (scaled by t^2 / 12 r^2) or "director" (replaced by
+    # the chord's mismatch with the mean director, with the shear rigidity); kernels.
+    # _hourglass_loop; model_from_arrays resolves its "auto"
     hourglass_normal: str = "membrane"
 
     @property
@@ -482,8 +483,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     connectivity, whose boundary edges give the boundary term) and integration_correction,
     the gradient weights are made to satisfy the integration constraint
     (:func:`integration_consistent_weights`); without cells they stay the Eq. (4)-(5) weights.
-    hourglass_normal: "membrane" or "bending", the stiffness of the hourglass penalty across
-    the surface (:attr:`Model.hourglass_normal`); "auto" (default): "bending" with
+    hourglass_normal: "membrane", "bending" or "director", the hourglass penalty across the
+    surface (:attr:`Model.hourglass_normal`); "auto" (default): "director" with
     gradient_order = 2, "membrane" with first-order gradients (README, hourglass control).
     """
     if hourglass_normal not in HOURGLASS_NORMAL:
@@ -514,7 +515,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     _check_correction(eig, X, nb, source)
     quadratic = np.zeros(n, bool)
     if hourglass_normal == "auto":
-        hourglass_normal = "bending" if gradient_order == 2 else "membrane"
+        hourglass_normal = "director" if gradient_order == 2 else "membrane"
     if gradient_order == 2:
         G, quadratic = _with_quadratic_weights(X, frames, areas, h, nb, G)
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)

@@ -258,14 +258,17 @@ def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, 
 
 
 @njit(cache=True, parallel=True)
-def _hourglass_blocks(ptr, rev, coef, k, gs, Hyd, Hyo):
+def _hourglass_blocks(ptr, rev, coef, k, gs, dn, Hyd, Hyo):
     """Hessian of Pi_hg in y = (x_a, a1_a, a2_a, d_a), scalar blocks acting as (x) I_3:
     diagonal Hyd (n, 4, 4) and, for pair p = (a, b), the block (a, b) in Hyo[p].
 
     Term (a, b): e = u_F . y_a + u_S . y_b, u_F = (-1, -c_ab/2), u_S = (1, c_ba/2). With the
     bending-scaled normal part, gs[p] = g_p s_p (s = e.m, m = (d_a + d_b)/2 = w . y, w = (0, 0,
     0, 1/2) on both) adds the (x) I_3 part -k g s (u w^T + w u^T) of -1/2 k g d2(s^2); the
-    rank-one rest -k g ds ds^T is :func:`_normal_rank_one_rows`."""
+    rank-one rest -k g ds ds^T is :func:`_normal_rank_one_rows`. The director chord term
+    1/2 k_n c^2 (c = (x_b - x_a).m - const, u = (-1, 0, 0, 0), (1, 0, 0, 0)) adds, with dn[p] =
+    k_n c_p, the same form with the opposite sign; its rank-one rest is
+    :func:`_director_rank_one_rows`."""
     n = ptr.shape[0] - 1
     for a in prange(n):
         uf = np.empty(4)
@@ -293,12 +296,19 @@ def _hourglass_blocks(ptr, rev, coef, k, gs, Hyd, Hyo):
                     Hyd[a, 3, i] -= c * uf[i]
                     Hyo[p, i, 3] -= c * uf[i]
                     Hyo[p, 3, i] -= c * us[i]
+            c = dn[p]  # +1/2 k_n c^2 on u = (-+1, 0, 0, 0): both ordered pairs
+            if c != 0.0:
+                Hyd[a, 0, 3] -= c
+                Hyd[a, 3, 0] -= c
+                Hyo[p, 0, 3] -= c
+                Hyo[p, 3, 0] += c
 
 
 @njit(cache=True, parallel=True)
-def _normal_mismatch(x, d, X, ptr, idx, basis_inv, grad_x, thick, gs, e, mm):
+def _normal_mismatch(x, d, X, N0, ptr, idx, basis_inv, grad_x, thick, mode, gs, cn, e, mm):
     """Per ordered pair p = (a, b): the hourglass mismatch e_p (as the time loop forms it),
-    m_p = (d_a + d_b)/2 and gs[p] = g_ab (e . m), g = 1 - min(1, t_ab^2 / 12 r_ab^2)."""
+    m_p = (d_a + d_b)/2, gs[p] = g_ab (e . m) (mode 1: g = 1 - min(1, t_ab^2 / 12 r_ab^2);
+    mode 2: g = 1) and, mode 2, the chord term cn[p] = (x_b - x_a).m - (X_b - X_a).M."""
     n = ptr.shape[0] - 1
     for a in prange(n):
         for p in range(ptr[a], ptr[a + 1]):
@@ -307,15 +317,21 @@ def _normal_mismatch(x, d, X, ptr, idx, basis_inv, grad_x, thick, gs, e, mm):
             c = basis_inv[a] @ DX
             r = basis_inv[b] @ DX
             tab = 0.5 * (thick[a] + thick[b])
-            g = 1.0 - min(1.0, tab * tab / (12.0 * (DX[0] ** 2 + DX[1] ** 2 + DX[2] ** 2)))
+            if mode == 1:
+                g = 1.0 - min(1.0, tab * tab / (12.0 * (DX[0] ** 2 + DX[1] ** 2 + DX[2] ** 2)))
+            else:
+                g = 1.0
             s = 0.0
+            c_n = 0.0
             for i in range(3):
                 e[p, i] = x[b, i] - x[a, i] - 0.5 * (
                     c[0] * grad_x[a, i, 0] + c[1] * grad_x[a, i, 1] + c[2] * d[a, i]
                     + r[0] * grad_x[b, i, 0] + r[1] * grad_x[b, i, 1] + r[2] * d[b, i])
                 mm[p, i] = 0.5 * (d[a, i] + d[b, i])
                 s += e[p, i] * mm[p, i]
+                c_n += (x[b, i] - x[a, i]) * mm[p, i] - DX[i] * 0.5 * (N0[a, i] + N0[b, i])
             gs[p] = g * s
+            cn[p] = c_n if mode == 2 else 0.0
 
 
 @njit(cache=True)
@@ -356,6 +372,36 @@ def _normal_rank_one_rows(ptr, idx, rev, G, gsum, coef, e, mm, Tv, rows, cols, v
                     v = 0.0
                     for i in range(3):
                         v += (-0.5 * q2 * mm[p, i] + 0.5 * e[p, i]) * Tv[part, k, i]
+                    rows[z] = p
+                    cols[z] = 5 * part + 3 + k
+                    vals[z] = v
+                    z += 1
+    return z
+
+
+@njit(cache=True)
+def _director_rank_one_rows(ptr, idx, x, mm, Tv, rows, cols, vals):
+    """COO rows of dc/dq for the pairs a < b (row = pair index), c = (x_b - x_a).m - const:
+    -m on x_a, m on x_b, 1/2 (x_b - x_a).t_k on the rotations of a and b. Returns the count."""
+    n = ptr.shape[0] - 1
+    z = 0
+    for a in range(n):
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            if b <= a:
+                continue
+            for side in range(2):
+                part = a if side == 0 else b
+                sign = -1.0 if side == 0 else 1.0
+                for i in range(3):
+                    rows[z] = p
+                    cols[z] = 5 * part + i
+                    vals[z] = sign * mm[p, i]
+                    z += 1
+                for k in range(2):
+                    v = 0.0
+                    for i in range(3):
+                        v += 0.5 * (x[b, i] - x[a, i]) * Tv[part, k, i]
                     rows[z] = p
                     cols[z] = 5 * part + 3 + k
                     vals[z] = v
@@ -655,18 +701,20 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     hg = mech.hourglass > 0.0
     rptr2, rcol2, rptr3, rcol3 = _patterns(m)
     nch = _nchunk(n)
-    bending = hg and mech.hourglass_bend > 0.0
+    mode = int(mech.hourglass_mode) if hg else 0
+    bending = mode > 0
     if hg:
         Hyd = np.empty((n, 4, 4))
         Hyo = np.empty((len(nb.idx), 4, 4))
         khg = mech.hourglass * mech.khg
         coef = m.pair_coords
-        gs = np.zeros(len(nb.idx))
+        gs, cn = np.zeros(len(nb.idx)), np.zeros(len(nb.idx))
         if bending:
             e, mm = np.empty((len(nb.idx), 3)), np.empty((len(nb.idx), 3))
-            _normal_mismatch(x, d, m.positions, nb.ptr, nb.idx, m.basis_ref_inverse, ws.grad_x,
-                             m.thickness, gs, e, mm)
-        _hourglass_blocks(nb.ptr, nb.rev, coef, khg, gs, Hyd, Hyo)
+            _normal_mismatch(x, d, m.positions, m.normals, nb.ptr, nb.idx, m.basis_ref_inverse,
+                             ws.grad_x, m.thickness, mode, gs, cn, e, mm)
+        kn = khg * _shear_ratio(m)
+        _hourglass_blocks(nb.ptr, nb.rev, coef, khg, gs, kn * cn, Hyd, Hyo)
         Y = np.empty((len(rcol2), 3))
         _hourglass_stage_a(nch, nb.ptr, nb.idx, m.grad_weights, m.grad_weight_sums, Hyd, Hyo,
                            rptr2, rcol2, Y)
@@ -686,13 +734,21 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     K = sp.csr_matrix((data, indices, indptr.astype(itype)), shape=(5 * n, 5 * n))
     K.has_sorted_indices = True
     if bending:
-        K = _with_normal_rank_one(m, K, khg, gs, coef, e, mm, Tv)
+        K = _with_normal_rank_one(m, K, khg, mode, x, coef, e, mm, Tv)
     return K, f, axes
 
 
-def _normal_rank_one(m, khg, coef, e, mm, Tv, structural=False):
-    """-sum_{a<b} 2 k g ds ds^T (csr, 5n x 5n), the rank-one part of the bending-scaled normal
-    penalty's Hessian; structural: the same pattern with positive entries (no cancellation)."""
+def _shear_ratio(m) -> float:
+    """kappa G / (E / (1 - nu^2)): the director chord term's rigidity over the membrane one
+    (as kernels._hourglass_loop forms it)."""
+    mat = m.material
+    return mat.shear_factor * (1.0 - mat.nu) / 2.0
+
+
+def _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=False):
+    """The rank-one parts of the normal penalty's Hessian (csr, 5n x 5n): -sum_{a<b} 2 k g ds
+    ds^T (modes 1, 2) and +sum_{a<b} 2 k_n dc dc^T (mode 2); structural: the same pattern with
+    positive entries (no cancellation)."""
     nb = m.neighbours
     owner = nb.owner
     deg = np.diff(nb.ptr)
@@ -705,10 +761,25 @@ def _normal_rank_one(m, khg, coef, e, mm, Tv, structural=False):
     if structural:
         vals[:] = 1.0
     D = sp.csr_matrix((vals[:z], (rows[:z], cols[:z])), shape=(len(nb.idx), 5 * m.n))
-    g = 1.0 - np.minimum(1.0, (0.5 * (m.thickness[owner] + m.thickness[nb.idx])) ** 2
-                         / (12.0 * np.sum((m.positions[nb.idx] - m.positions[owner]) ** 2, 1)))
+    if mode == 1:
+        g = 1.0 - np.minimum(1.0, (0.5 * (m.thickness[owner] + m.thickness[nb.idx])) ** 2
+                             / (12.0 * np.sum((m.positions[nb.idx] - m.positions[owner]) ** 2,
+                                              1)))
+    else:
+        g = 1.0
     w = np.ones(len(nb.idx)) if structural else -2.0 * khg * g
-    out = (D.T @ sp.diags(w) @ D).tocsr()
+    out = D.T @ sp.diags(w) @ D
+    if mode == 2:
+        size = 10 * int(np.count_nonzero(upper))
+        rows, cols = np.empty(size, np.int64), np.empty(size, np.int64)
+        vals = np.empty(size)
+        z = _director_rank_one_rows(nb.ptr, nb.idx, x, mm, Tv, rows, cols, vals)
+        if structural:
+            vals[:] = 1.0
+        C = sp.csr_matrix((vals[:z], (rows[:z], cols[:z])), shape=(len(nb.idx), 5 * m.n))
+        w = np.ones(len(nb.idx)) if structural else 2.0 * khg * _shear_ratio(m)
+        out = out + C.T @ sp.diags(w) @ C
+    out = out.tocsr()
     out.sum_duplicates()
     out.sort_indices()
     return out
@@ -717,21 +788,21 @@ def _normal_rank_one(m, khg, coef, e, mm, Tv, structural=False):
 _UNION: dict = {}
 
 
-def _with_normal_rank_one(m, K, khg, gs, coef, e, mm, Tv):
+def _with_normal_rank_one(m, K, khg, mode, x, coef, e, mm, Tv):
     """K + the rank-one part, on a pattern that depends on the model only (the union of K's
     and the rank-one part's structural patterns): the static solver reuses its orderings."""
     key = id(m)
     hit = _UNION.get(key)
-    if hit is None or hit[0] is not m.neighbours or hit[1].shape != K.shape:
-        S = _normal_rank_one(m, khg, coef, e, mm, Tv, structural=True)
+    if hit is None or hit[0] is not m.neighbours or hit[1].shape != K.shape or hit[2] != mode:
+        S = _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=True)
         Kp = sp.csr_matrix((np.ones(K.nnz), K.indices, K.indptr), shape=K.shape)
         U = (Kp + S).tocsr()
         U.sort_indices()
         if len(_UNION) >= 8:
             _UNION.clear()
-        _UNION[key] = hit = (m.neighbours, U)
+        _UNION[key] = hit = (m.neighbours, U, mode)
     U = hit[1]
-    R = _normal_rank_one(m, khg, coef, e, mm, Tv)
+    R = _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv)
     data = np.zeros(U.nnz)
     _scatter_rows(U.indptr, U.indices, K.indptr, K.indices, K.data, data)
     _scatter_rows(U.indptr, U.indices, R.indptr, R.indices, R.data, data)
