@@ -101,6 +101,7 @@ class StaticResult:
 
 
 MIN_TURN_COSINE = 0.5  # arc length: a converged increment more than 60 degrees off the predictor
+LIMIT_MODE_COSINE = 0.5  # a critical mode within 60 degrees of K^-1 q: a limit point
 # is rejected (the step is cut)
 
 
@@ -453,8 +454,10 @@ class StaticSolver:
             if monitor is not None:
                 monitor(self)  # converged states only: before any branch switch
             if (np.sign(eig) != np.sign(eig_before) and eig_before > 0
-                    and self.lpf > lpf_hist[-2]):
-                # eigenvalue crosses zero while the load still rises: bifurcation
+                    and self.lpf > lpf_hist[-2] and not self._along_the_load(mode)):
+                # eigenvalue crosses zero while the load still rises, with a critical mode that
+                # does no work on the load: bifurcation (a mode along the load is a limit point
+                # being passed: the hinged roof at 41 x 41 was switched back down its own path)
                 lam_c = lpf_hist[-2] + (self.lpf - lpf_hist[-2]) * eig_before / (eig_before - eig)
                 res.critical_points.append(CriticalPoint("bifurcation", lam_c, accepted,
                                                          eig_before, eig))
@@ -477,6 +480,26 @@ class StaticSolver:
         self._apply(scale * mode, 0.0)
         self._add_work(ext_start, u_start)
         return scale * mode
+
+    def _along_the_load(self, mode) -> bool:
+        """Whether a critical mode is the path's own tangent direction, K^-1 q (q the load
+        vector of lambda), to within 60 degrees in the arc's weighted norm: a limit point being
+        passed, not a bifurcation. Near a limit point K^-1 q is dominated by the critical mode
+        (amplified by 1 / eigenvalue); at a bifurcation the mode does no work on the load
+        (phi . q = 0, the column's sway against its axial load) and K^-1 q has none of it.
+        (The cosine of phi with q itself is no test: under a point load it is small for any
+        smooth mode.) Seen on the hinged roof at 41 x 41: its limit point was taken for a
+        bifurcation, and the branch switch sent the path back down its own branch."""
+        if mode is None:
+            return False
+        try:
+            du_t = self._factor().solve(self._load_vector())
+        except RuntimeError:
+            return False
+        w = self.weight[self.free]
+        dot = float(np.sum(w * mode * du_t))
+        norms = math.sqrt(float(np.sum(w * mode ** 2)) * float(np.sum(w * du_t ** 2)))
+        return norms > 0 and abs(dot) > LIMIT_MODE_COSINE * norms
 
     def _left_the_path(self, Du, Dl, Du_pred, dl_pred) -> bool:
         """Whether a converged arc-length increment (Du, Dl) has left the path its predictor
