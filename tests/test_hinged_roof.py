@@ -50,3 +50,47 @@ def test_point_load_dimple_is_smooth_except_with_the_bending_scaled_penalty(norm
         assert centre > ring1 > ring2  # a dimple, falling off monotonically
     else:
         assert ring1 < ring2  # the checkerboard spike
+
+
+CALCULIX = ROOT / "examples" / "references" / "hinged_roof_calculix.csv"
+CALCULIX_LIMIT = 2216.1  # N, S8R 64 x 64 (32 x 32: 2217.1; extrapolated 2215.6), at 10.86 mm
+
+
+def _snap_through(run_variant, n):
+    summary, h = run_variant(ROOF, [("n_arc = 21", f"n_arc = {n}"),
+                                    ("n_axial = 21", f"n_axial = {n}")], f"roof_{n}")
+    assert summary["status"] == "completed" and summary["lpf_reached"] == pytest.approx(1.0)
+    kinds = [c["kind"] for c in summary["critical_points"]]
+    assert kinds == ["limit"]  # a limit point, not taken for a bifurcation
+    return summary, h
+
+
+def test_static_arc_length_snaps_through(run_variant):
+    """21 x 21 (spacing 2 t): the path rises to the limit load, falls (lambda decreasing, the
+    centre still going in) to a minimum and rises again to the reference load; measured limit
+    2135.6 N (-3.6 % of CalculiX) at 13.7 mm (CalculiX: 10.86 mm; the centre's own deflection
+    carries the particle's dimple under the point load), minimum 541 N (CalculiX 509 N)."""
+    summary, h = _snap_through(run_variant, 21)
+    P, w = h["load"], h["centre_deflection"]
+    limit = summary["limit_load"]["value"]
+    assert limit / CALCULIX_LIMIT - 1 == pytest.approx(-0.0363, abs=0.003)
+    peak = int(np.argmax(P[:len(P) // 2]))
+    low = peak + int(np.argmin(P[peak:]))
+    assert P[low] < 0.3 * P[peak] and P[-1] == pytest.approx(3000.0)
+    assert np.all(np.diff(w[peak:low + 1]) > 0)  # no snap-back in the centre deflection
+    ref = np.loadtxt(CALCULIX, delimiter=",", skiprows=1)
+    minimum = ref[ref[:, 0] > 12.0, 1].min()  # CalculiX: 509.0 N (at 19.5 mm)
+    assert P[low] / minimum - 1 == pytest.approx(0.062, abs=0.005)  # measured (31 x 31: +0.7 %)
+    e = summary["energies"]
+    assert abs(e["balance_error"]) < 5e-3 * e["external_work"]  # trapezoid between increments
+
+
+@pytest.mark.slow
+def test_limit_load_converges_to_calculix(run_variant):
+    """31 x 31: limit 2223.6 N, +0.34 % of CalculiX (41 x 41: 2222.6 N, +0.29 %); the sampled
+    minimum past it 512.7 N (+0.7 %; 41 x 41: 507.0 N)."""
+    summary, h = _snap_through(run_variant, 31)
+    assert summary["limit_load"]["value"] / CALCULIX_LIMIT - 1 == pytest.approx(0.0034, abs=0.001)
+    P = h["load"]
+    peak = int(np.argmax(P[:len(P) // 2]))
+    assert P[peak:].min() / 509.04 - 1 == pytest.approx(0.007, abs=0.005)
