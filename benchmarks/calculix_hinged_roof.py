@@ -101,10 +101,7 @@ def mesh(n: int):
     return nodes, elements
 
 
-def _ids(ids, per_line: int = 16) -> str:
-    ids = list(ids)
-    return "\n".join(", ".join(str(k) for k in ids[m:m + per_line])
-                     for m in range(0, len(ids), per_line))
+_ids = cc._lines_of_ids  # node ids, 16 per line
 
 
 def _g(v: float) -> str:
@@ -207,8 +204,8 @@ def run(n: int, inc: float = 0.25, w_end: float = W_END, threads: int = 1,
         v = [0.0] + [r[key] for r in rows]
         dv = [abs(v[k + 1] - v[k]) for k in range(len(v) - 1)]
         # an increment's change over the mean of its neighbours' (~1 on a smooth path)
-        jumps.append(max(dv[k] / (0.5 * (dv[k - 1] + dv[k + 1]) + 1e-30)
-                         for k in range(1, len(dv) - 1)))
+        jumps.append(max((dv[k] / (0.5 * (dv[k - 1] + dv[k + 1]) + 1e-30)
+                          for k in range(1, len(dv) - 1)), default=1.0))
     asym = max(max(abs(r["edge_ux"] - r["edge2_ux"]), abs(r["crown_ux"] - r["crown2_ux"]))
                for r in rows)
     return {"mesh": f"{n}x{n}", "n": n, "elements": n * n, "increment_mm": inc,

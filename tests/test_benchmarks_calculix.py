@@ -180,3 +180,19 @@ def test_pinched_hemisphere_deck_has_the_four_quarter_loads(tmp_path):
     loads = [s.replace(" ", "").split(",") for s in _section(deck, "*CLOAD") if s.strip()]
     assert sorted((int(d), float(v)) for _, d, v in loads) == [(1, 1.0), (2, -1.0)]
     assert "*BOUNDARY" in deck.upper()
+
+
+@pytest.mark.skipif(shutil.which("ccx") is None, reason="CalculiX (ccx) not installed")
+def test_hinged_roof_calculix_run_passes_the_limit_point(tmp_path):
+    """benchmarks/calculix_hinged_roof.py on 4 x 4 S8R to 14 mm (0.2 s): displacement control
+    passes the limit point (measured 2276 N at 10 mm on this mesh; 64 x 64: 2216.1 N at
+    10.86 mm, the reference) and the hinge reactions balance the load."""
+    import subprocess
+    r = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "calculix_hinged_roof.py"),
+                        "--mesh", "4", "--w-end", "14", "--inc", "1", "--json"], cwd=tmp_path,
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    import json
+    row = json.loads(r.stdout)[0]
+    assert 2200.0 < row["limit_load_N"] < 2300.0 and 9.0 < row["limit_w_mm"] < 12.0
+    assert row["equilibrium_error"] < 1e-5 and row["asymmetry_mm"] < 1e-6

@@ -412,8 +412,8 @@ _hourglass_pass = _hourglass_serial  # the loop a pass calls; rebound per chain 
 
 
 def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
-                                area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
-                                e_hg):
+                                area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
+                                f_cons, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
     The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
@@ -570,15 +570,16 @@ def amplitude(kind, ptr, tt, vv, i, t):
     return vv[j] + (vv[j + 1] - vv[j]) * s
 
 
-def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal, mu_visc,
-                        c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
+                        shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
+                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
                         f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
     hourglass_and_viscosity(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area,
-                            thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+                            thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons,
+                            f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
