@@ -2,7 +2,8 @@
 
 Runs the example case files of the thin strip rolled into a circle, the Scordelis-Lo roof and
 the pinched hemisphere (each with the gradient order its file sets, then with the other one),
-and prints each result against its closed form or its literature and CalculiX references.
+and the hinged roof's snap-through, and prints each result against its closed form or its
+literature and CalculiX references.
 
     python examples/obstacle_course.py            # about 2 minutes on 2 cores
     python examples/obstacle_course.py --quick    # coarser particles (about 20 s)
@@ -82,6 +83,16 @@ def hemisphere(order: int, size: tuple[int, int], tmp: Path) -> list[str]:
             f"{(u / 0.0924 - 1) * 100:+.1f} % / {(u / 0.09372 - 1) * 100:+.1f} % (CalculiX)"]
 
 
+def hinged_roof(size: int, tmp: Path) -> list[str]:
+    """The snap-through's limit load by static arc length (quadratic gradients, its file)."""
+    h = _run(HERE / "hinged_roof.toml", {"n_arc = 21": f"n_arc = {size}",
+                                         "n_axial = 21": f"n_axial = {size}"}, tmp, "hinged")
+    P = h["load"]
+    peak = float(np.max(P[:len(P) // 2]))  # the sampled limit (summary.json interpolates it)
+    return [f"hinged roof {size}x{size}, order 2", "limit load (sampled)", f"{peak:.1f} N",
+            "CalculiX S8R 2216.1 N", f"{(peak / 2216.1 - 1) * 100:+.2f} %"]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="coarser roof and hemisphere")
@@ -96,6 +107,7 @@ def main():
             rows.append(roof(order, roof_size, Path(tmp)))
             rows.append(hemisphere(order, hemi_size, Path(tmp)))
             print(*(f"| {' | '.join(r)} |" for r in rows[-3:]), sep="\n", flush=True)
+        print(f"| {' | '.join(hinged_roof(21 if a.quick else 31, Path(tmp)))} |", flush=True)
 
 
 if __name__ == "__main__":
