@@ -71,6 +71,7 @@ from .kernel import SIGMA_2D, cubic_spline
 from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contravariant_tensor,
                          to_local_tensor)
 from .material import (bending_stiffness, membrane_stiffness, plane_stress_resultant,
+                       shear_to_membrane_rigidity,
                        transverse_shear_resultant)
 
 _U = np.uint64  # unsigned indices: no negative-index wraparound code in the inner loops
@@ -260,11 +261,19 @@ def _spline_slope(q, inv_h):
     return SIGMA_2D * inv_h * inv_h * inv_h * (3.0 * b * b - 0.75 * a * a)
 
 
+@njit(cache=True)
+def normal_mismatch_weight(mode, t, rr):
+    """g of the hourglass penalty's normal part 1/2 k g (e.m)^2 taken off |e|^2: mode 1
+    ("bending") g = 1 - min(1, t^2 / 12 r^2), the part left being the bending rigidity's share;
+    mode 2 ("director") g = 1, all of it (the chord term replaces it)."""
+    return 1.0 - min(1.0, t * t / (12.0 * rr)) if mode == 1 else 1.0
+
+
 def _hourglass_loop(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area, thick, E,
                     nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
     n = x.shape[0]
     cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
-    shear_ratio = kshear * (1.0 - nu) / 2.0  # kappa G t / C_m: the chord penalty's rigidity
+    shear_ratio = shear_to_membrane_rigidity(kshear, nu)  # the chord penalty's rigidity
     for a in prange(n):
         fx = fy = fz = 0.0
         vx = vy = vz = 0.0
@@ -323,10 +332,7 @@ def _hourglass_loop(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
                     # c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with the shear rigidity
                     # ("director", hourglass_normal_energy); k e becomes k (e - g s m), s = e.m,
                     # and m adds -k g s e to dPi/dd_a
-                    if hg_normal == 1.0:
-                        g = 1.0 - min(1.0, tab * tab / (12.0 * rr_ref))
-                    else:
-                        g = 1.0
+                    g = normal_mismatch_weight(hg_normal, tab, rr_ref)
                     m0 = 0.5 * (da0 + d[b, 0])
                     m1 = 0.5 * (da1 + d[b, 1])
                     m2 = 0.5 * (da2 + d[b, 2])
@@ -572,8 +578,8 @@ def amplitude(kind, ptr, tt, vv, i, t):
 
 def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
                         shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
-                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
-                        f_cons, tau):
+                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
+                        energy, f_visc, e_hg, f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
@@ -918,10 +924,10 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
-        internal_forces(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
-                        basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal, mu_visc,
-                        c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
-                        f_cons, tau)
+        internal_forces(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
+                        shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
+                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
+                        energy, f_visc, e_hg, f_cons, tau)
     return t
 
 

@@ -53,6 +53,12 @@ def membrane_stiffness(E, nu, t):
 
 
 @njit(cache=True)
+def shear_to_membrane_rigidity(kshear, nu):
+    """kappa G t / C_m = kappa (1 - nu) / 2: transverse-shear over membrane rigidity."""
+    return kshear * (1.0 - nu) / 2.0
+
+
+@njit(cache=True)
 def bending_stiffness(E, nu, t):
     """D = E t^3 / (12 (1 - nu^2)): plate bending rigidity."""
     return E * t ** 3 / (12.0 * (1.0 - nu * nu))

@@ -50,6 +50,8 @@ import scipy.sparse as sp
 from numba import njit, prange
 
 from .explicit import Mechanics, Workspace, default_threads, internal_forces
+from .kernels import normal_mismatch_weight
+from .material import shear_to_membrane_rigidity
 
 __all__ = ["rotation_axes", "rodrigues_array", "apply_increment", "generalized_forces",
            "generalized_forces_of", "tangent_stiffness", "tangent_and_forces",
@@ -305,22 +307,19 @@ def _hourglass_blocks(ptr, rev, coef, k, gs, dn, Hyd, Hyo):
 
 
 @njit(cache=True, parallel=True)
-def _normal_mismatch(x, d, X, N0, ptr, idx, basis_inv, grad_x, thick, mode, gs, cn, e, mm):
-    """Per ordered pair p = (a, b): the hourglass mismatch e_p (as the time loop forms it),
-    m_p = (d_a + d_b)/2, gs[p] = g_ab (e . m) (mode 1: g = 1 - min(1, t_ab^2 / 12 r_ab^2);
-    mode 2: g = 1) and, mode 2, the chord term cn[p] = (x_b - x_a).m - (X_b - X_a).M."""
+def _normal_mismatch(x, d, X, N0, ptr, idx, rev, coef, grad_x, thick, mode, g, gs, cn, e, mm):
+    """Per ordered pair p = (a, b): the hourglass mismatch e_p (as the time loop forms it, from
+    the pair coordinates coef), m_p = (d_a + d_b)/2, g[p] (kernels.normal_mismatch_weight),
+    gs[p] = g_p (e . m) and, mode 2, the chord term cn[p] = (x_b - x_a).m - (X_b - X_a).M."""
     n = ptr.shape[0] - 1
     for a in prange(n):
         for p in range(ptr[a], ptr[a + 1]):
             b = idx[p]
             DX = X[b] - X[a]
-            c = basis_inv[a] @ DX
-            r = basis_inv[b] @ DX
-            tab = 0.5 * (thick[a] + thick[b])
-            if mode == 1:
-                g = 1.0 - min(1.0, tab * tab / (12.0 * (DX[0] ** 2 + DX[1] ** 2 + DX[2] ** 2)))
-            else:
-                g = 1.0
+            c = coef[p]
+            r = -coef[rev[p]]  # [A1 A2 N]_b^-1 (X_b - X_a)
+            g[p] = normal_mismatch_weight(mode, 0.5 * (thick[a] + thick[b]),
+                                          DX[0] ** 2 + DX[1] ** 2 + DX[2] ** 2)
             s = 0.0
             c_n = 0.0
             for i in range(3):
@@ -330,7 +329,7 @@ def _normal_mismatch(x, d, X, N0, ptr, idx, basis_inv, grad_x, thick, mode, gs, 
                 mm[p, i] = 0.5 * (d[a, i] + d[b, i])
                 s += e[p, i] * mm[p, i]
                 c_n += (x[b, i] - x[a, i]) * mm[p, i] - DX[i] * 0.5 * (N0[a, i] + N0[b, i])
-            gs[p] = g * s
+            gs[p] = g[p] * s
             cn[p] = c_n if mode == 2 else 0.0
 
 
@@ -702,17 +701,17 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     rptr2, rcol2, rptr3, rcol3 = _patterns(m)
     nch = _nchunk(n)
     mode = int(mech.hourglass_mode) if hg else 0
-    bending = mode > 0
+    anisotropic = mode > 0  # "bending" or "director": terms beyond the (x) I_3 blocks
     if hg:
         Hyd = np.empty((n, 4, 4))
         Hyo = np.empty((len(nb.idx), 4, 4))
         khg = mech.hourglass * mech.khg
         coef = m.pair_coords
-        gs, cn = np.zeros(len(nb.idx)), np.zeros(len(nb.idx))
-        if bending:
+        g, gs, cn = (np.zeros(len(nb.idx)) for _ in range(3))
+        if anisotropic:
             e, mm = np.empty((len(nb.idx), 3)), np.empty((len(nb.idx), 3))
-            _normal_mismatch(x, d, m.positions, m.normals, nb.ptr, nb.idx, m.basis_ref_inverse,
-                             ws.grad_x, m.thickness, mode, gs, cn, e, mm)
+            _normal_mismatch(x, d, m.positions, m.normals, nb.ptr, nb.idx, nb.rev, coef,
+                             ws.grad_x, m.thickness, mode, g, gs, cn, e, mm)
         kn = khg * _shear_ratio(m)
         _hourglass_blocks(nb.ptr, nb.rev, coef, khg, gs, kn * cn, Hyd, Hyo)
         Y = np.empty((len(rcol2), 3))
@@ -733,22 +732,21 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
           Hyo, Y, rptr2, rcol2, rptr3, rcol3, indptr, indices, data)
     K = sp.csr_matrix((data, indices, indptr.astype(itype)), shape=(5 * n, 5 * n))
     K.has_sorted_indices = True
-    if bending:
-        K = _with_normal_rank_one(m, K, khg, mode, x, coef, e, mm, Tv)
+    if anisotropic:
+        K = _with_normal_rank_one(m, K, khg, g, mode, x, coef, e, mm, Tv)
     return K, f, axes
 
 
 def _shear_ratio(m) -> float:
     """kappa G / (E / (1 - nu^2)): the director chord term's rigidity over the membrane one
     (as kernels._hourglass_loop forms it)."""
-    mat = m.material
-    return mat.shear_factor * (1.0 - mat.nu) / 2.0
+    return shear_to_membrane_rigidity(m.material.shear_factor, m.material.nu)
 
 
-def _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=False):
+def _normal_rank_one(m, khg, g, mode, x, coef, e, mm, Tv, structural=False):
     """The rank-one parts of the normal penalty's Hessian (csr, 5n x 5n): -sum_{a<b} 2 k g ds
-    ds^T (modes 1, 2) and +sum_{a<b} 2 k_n dc dc^T (mode 2); structural: the same pattern with
-    positive entries (no cancellation)."""
+    ds^T (modes 1, 2; g per pair) and +sum_{a<b} 2 k_n dc dc^T (mode 2); structural: the same
+    pattern with positive entries (no cancellation)."""
     nb = m.neighbours
     owner = nb.owner
     deg = np.diff(nb.ptr)
@@ -761,12 +759,6 @@ def _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=False):
     if structural:
         vals[:] = 1.0
     D = sp.csr_matrix((vals[:z], (rows[:z], cols[:z])), shape=(len(nb.idx), 5 * m.n))
-    if mode == 1:
-        g = 1.0 - np.minimum(1.0, (0.5 * (m.thickness[owner] + m.thickness[nb.idx])) ** 2
-                             / (12.0 * np.sum((m.positions[nb.idx] - m.positions[owner]) ** 2,
-                                              1)))
-    else:
-        g = 1.0
     w = np.ones(len(nb.idx)) if structural else -2.0 * khg * g
     out = D.T @ sp.diags(w) @ D
     if mode == 2:
@@ -788,13 +780,13 @@ def _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=False):
 _UNION: dict = {}
 
 
-def _with_normal_rank_one(m, K, khg, mode, x, coef, e, mm, Tv):
+def _with_normal_rank_one(m, K, khg, g, mode, x, coef, e, mm, Tv):
     """K + the rank-one part, on a pattern that depends on the model only (the union of K's
     and the rank-one part's structural patterns): the static solver reuses its orderings."""
     key = id(m)
     hit = _UNION.get(key)
     if hit is None or hit[0] is not m.neighbours or hit[1].shape != K.shape or hit[2] != mode:
-        S = _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv, structural=True)
+        S = _normal_rank_one(m, khg, g, mode, x, coef, e, mm, Tv, structural=True)
         Kp = sp.csr_matrix((np.ones(K.nnz), K.indices, K.indptr), shape=K.shape)
         U = (Kp + S).tocsr()
         U.sort_indices()
@@ -802,7 +794,7 @@ def _with_normal_rank_one(m, K, khg, mode, x, coef, e, mm, Tv):
             _UNION.clear()
         _UNION[key] = hit = (m.neighbours, U, mode)
     U = hit[1]
-    R = _normal_rank_one(m, khg, mode, x, coef, e, mm, Tv)
+    R = _normal_rank_one(m, khg, g, mode, x, coef, e, mm, Tv)
     data = np.zeros(U.nnz)
     _scatter_rows(U.indptr, U.indices, K.indptr, K.indices, K.data, data)
     _scatter_rows(U.indptr, U.indices, R.indptr, R.indices, R.data, data)
