@@ -181,13 +181,13 @@ def test_full_and_modified_newton_follow_the_same_path(tmp_path, monkeypatch):
     import sphshell.static as static
     from sphshell.static import StaticSettings, StaticSolver
     count = {"n": 0}
-    real = static.factorize
+    real = static.OrderedFactors.__init__
 
-    def counting(K):
+    def counting(self, *args):
         count["n"] += 1
-        return real(K)
+        real(self, *args)
 
-    monkeypatch.setattr(static, "factorize", counting)
+    monkeypatch.setattr(static.OrderedFactors, "__init__", counting)
     path = _variant(tmp_path, COLUMN, "column_newton", 'analysis = "static"')
     try:
         built = build_case(load_case(path), path)
@@ -277,3 +277,30 @@ def test_static_column_with_the_fe_imperfection_within_one_percent_of_calculix(t
                                kGA=5 / 6 * E / 2.6 * b * h, shortening=D[mid])
     err_beam = P[mid] / beam["load"] - 1
     assert np.all(err_beam < 0) and np.max(np.abs(err_beam)) < 0.01
+
+
+def test_ordered_factors_solve_and_eigenpairs_in_the_original_ordering():
+    """The LU in a fixed fill-reducing ordering gives the solution and the eigenpairs nearest
+    zero of the unpermuted matrix (symmetric indefinite, with stored zeros in its pattern)."""
+    import scipy.sparse as sp
+    from sphshell.static import OrderedFactors, fill_reducing_order
+    rng = np.random.default_rng(3)
+    n = 60
+    A = sp.random(n, n, density=0.08, random_state=rng)
+    A = (A + A.T + sp.diags(np.linspace(-2.0, 5.0, n))).tocsc()  # symmetric indefinite
+    rows, cols = A.nonzero()
+    for i, j in list(zip(rows, cols))[::7]:
+        A[i, j] = A[j, i] = 0.0  # stored zeros stay in the pattern
+    assert A.count_nonzero() < A.nnz
+    order = fill_reducing_order(A)
+    assert sorted(order) == list(range(n))
+    Ap = A[order][:, order].tocsc()
+    f = OrderedFactors(Ap, order)
+    b = rng.standard_normal(n)
+    assert np.allclose(A @ f.solve(b), b, atol=1e-10)
+    vals, vecs = f.eigenpairs_nearest_zero(3)
+    dense = np.linalg.eigvalsh(A.toarray())
+    nearest = np.sort(dense[np.argsort(np.abs(dense))[:3]])
+    assert np.allclose(np.sort(vals), nearest, atol=1e-9)
+    for lam, v in zip(vals, vecs.T):
+        assert np.linalg.norm(A @ v - lam * v) < 1e-8

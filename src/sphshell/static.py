@@ -146,6 +146,48 @@ def factorize(K: sp.spmatrix):
                      options=dict(SymmetricMode=True))
 
 
+def fill_reducing_order(pattern: sp.spmatrix) -> np.ndarray:
+    """SuperLU's minimum-degree ordering on A + A^T of a sparsity pattern (every stored entry,
+    zero or not), as p with A[p][:, p] the reordered matrix: from the LU of a diagonally
+    dominant matrix of that pattern, as splu offers no ordering on its own. (The tangent of the
+    reference state has stored zeros, e.g. its geometric stiffness, that later states fill:
+    an ordering of its non-zeros alone doubled the factorisation time of a 13 x 139 arch.)"""
+    A = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
+                      shape=pattern.shape)
+    A = A + sp.diags(np.asarray(abs(A).sum(axis=0)).ravel() + 1.0, format="csc")
+    lu = factorize(A)
+    return np.argsort(lu.perm_c)
+
+
+class OrderedFactors:
+    """Sparse LU of K_FF in a fill-reducing ordering fixed for the model (the tangent's pattern
+    does not change along a path), so that the ordering is computed once, not at every
+    factorisation: K_FF[p][:, p] = L U. Solves and eigenpairs are returned in the original
+    ordering. (Arch 5 x 47: 11 ms against 23 ms per factorisation, the same fill.)"""
+
+    def __init__(self, K_ordered: sp.csc_matrix, order: np.ndarray):
+        self.K, self.order = K_ordered, order
+        self.lu = spla.splu(K_ordered, permc_spec="NATURAL", diag_pivot_thresh=1e-3,
+                            options=dict(SymmetricMode=True))
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x = np.empty_like(b)
+        x[self.order] = self.lu.solve(b[self.order])
+        return x
+
+    def eigenpairs_nearest_zero(self, k: int):
+        """The k eigenpairs of K_FF nearest zero (shift-invert about 0 with these factors; a
+        Lanczos basis of 4k + 1 vectors, which needs 14 solves where eigsh's default of 20
+        needed 22, for the same values)."""
+        n = self.K.shape[0]
+        OPinv = spla.LinearOperator(self.K.shape, matvec=self.lu.solve, dtype=float)
+        vals, vecs = spla.eigsh(self.K, k=k, sigma=0.0, which="LM", OPinv=OPinv,
+                                ncv=min(n - 1, 4 * k + 1))
+        out = np.empty_like(vecs)
+        out[self.order] = vecs
+        return vals, out
+
+
 class SubmatrixMaps:
     """K_FF (csc) and K_FP (csr) of tangents that share one sparsity pattern, by gathering the
     stored entries of K through index maps built once (no fancy indexing per iteration)."""
@@ -155,11 +197,22 @@ class SubmatrixMaps:
         self.indptr, self.indices = K.indptr.copy(), K.indices.copy()
         tag = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=np.float64), K.indices, K.indptr),
                             shape=K.shape)
-        ff = tag[free][:, free].tocsc()
-        ff.sort_indices()
-        self.ff = (ff.data.astype(np.int64) - 1, ff.indices, ff.indptr, ff.shape)
+        self._tag_ff = tag[free][:, free]
+        self.ff = self._gather(self._tag_ff)
+        self.ff_ordered = None
         fp = tag[free][:, prescribed].tocsr()
         self.fp = (fp.data.astype(np.int64) - 1, fp.indices, fp.indptr, fp.shape)
+
+    @staticmethod
+    def _gather(tag_ff):
+        ff = tag_ff.tocsc()
+        ff.sort_indices()
+        return (ff.data.astype(np.int64) - 1, ff.indices, ff.indptr, ff.shape)
+
+    def set_ordering(self, order: np.ndarray):
+        """Also gather K_FF in the ordering order (K_FF[order][:, order])."""
+        self.order = order
+        self.ff_ordered = self._gather(self._tag_ff[order][:, order])
 
     def _check(self, K):
         if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
@@ -168,6 +221,11 @@ class SubmatrixMaps:
     def free_free(self, K) -> sp.csc_matrix:
         self._check(K)
         m, i, p, shape = self.ff
+        return sp.csc_matrix((K.data[m], i, p), shape=shape)
+
+    def free_free_ordered(self, K) -> sp.csc_matrix:
+        self._check(K)
+        m, i, p, shape = self.ff_ordered
         return sp.csc_matrix((K.data[m], i, p), shape=shape)
 
     def free_prescribed(self, K) -> sp.csr_matrix:
@@ -242,6 +300,7 @@ class StaticSolver:
                             * max(float(diag[:, :3].max()), float(diag[:, 3:].max()) / Lc))
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
         check_supported(self._Kff(), self.free, n)
+        self._blocks.set_ordering(fill_reducing_order(self._Kff()))
 
     # ------------------------------------------------------------------ state
     def _fixed_rotations(self) -> np.ndarray:
@@ -329,13 +388,16 @@ class StaticSolver:
 
     def snapshot(self):
         st = self.state
-        return (st.x.copy(), st.d.copy(), st.R.copy(), self.lpf, self.u_total.copy(), self._work)
+        lu = self._lu if self.tangent_current else None  # factors of this state's tangent
+        return (st.x.copy(), st.d.copy(), st.R.copy(), self.lpf, self.u_total.copy(), self._work,
+                lu)
 
     def restore(self, snap):
         st = self.state
         st.x, st.d, st.R = snap[0].copy(), snap[1].copy(), snap[2].copy()
         self.lpf, self.u_total, self._work = snap[3], snap[4].copy(), snap[5]
         self._refresh()
+        self._lu = snap[6]  # the same state: its factors, if it had them, need not be redone
 
     # ------------------------------------------------------------------ linear algebra
     def _Kff(self):
@@ -344,7 +406,11 @@ class StaticSolver:
     def _factor(self):
         """LU factors of K_FF of the current state (computed once per state)."""
         if self._lu is None:
-            self._lu = factorize(self._Kff())
+            if self._blocks.ff_ordered is not None:
+                self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K),
+                                          self._blocks.order)
+            else:
+                self._lu = factorize(self._Kff())
         return self._lu
 
     def _load_vector(self):
@@ -359,17 +425,20 @@ class StaticSolver:
         (shift-invert about 0, with the factors of K_FF that the next increment reuses). Just past
         a bifurcation the critical eigenvalue is negative while the next one may be closer to
         zero: the lowest, not the nearest, is the one whose mode starts the secondary branch."""
-        Kff = self._Kff()
-        n = Kff.shape[0]
+        n = int(np.count_nonzero(self.free))
         if n < 3:
             return float("nan"), None
         try:
             lu = self._factor()
         except RuntimeError:
             return float("nan"), None  # singular tangent: no eigenvalue estimate
-        OPinv = spla.LinearOperator(Kff.shape, matvec=lu.solve, dtype=float)
+        k = min(3, n - 2)
         try:
-            vals, vecs = spla.eigsh(Kff, k=min(3, n - 2), sigma=0.0, which="LM", OPinv=OPinv)
+            if isinstance(lu, OrderedFactors):
+                vals, vecs = lu.eigenpairs_nearest_zero(k)
+            else:
+                OPinv = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
+                vals, vecs = spla.eigsh(self._Kff(), k=k, sigma=0.0, which="LM", OPinv=OPinv)
         except (RuntimeError, spla.ArpackNoConvergence):
             return float("nan"), None
         i = int(np.argmin(vals))
