@@ -304,3 +304,20 @@ def test_ordered_factors_solve_and_eigenpairs_in_the_original_ordering():
     assert np.allclose(np.sort(vals), nearest, atol=1e-9)
     for lam, v in zip(vals, vecs.T):
         assert np.linalg.norm(A @ v - lam * v) < 1e-8
+
+
+def test_modified_newton_rejects_a_stale_step_that_raises_the_residual():
+    """A thin cantilever under an end load: the tangent of the unloaded strip turns the
+    membrane residual of the bent predictor into bending (measured: 150 -> 1.2e8). The stale
+    step is undone and retaken with the tangent of its state, so that modified Newton converges
+    on its own (before: every increment failed after 11 factorisations and was redone by full
+    Newton)."""
+    from sphshell.static import StaticSettings, StaticSolver
+    path = ROOT / "examples" / "cantilever_end_shear.toml"
+    built = build_case(load_case(path), path)
+    sv = StaticSolver(built.model, built.conditions,
+                      StaticSettings(method="newton", lpf_max=0.1, initial_increment=0.05,
+                                     detect_bifurcation=False))
+    for _ in range(2):
+        ok, iterations, _ = sv._increment(0.0, (np.zeros(int(sv.free.sum())), 0.0))
+        assert ok and iterations <= 12  # measured 8

@@ -7,6 +7,7 @@ from scipy.optimize import brentq
 
 from sphshell.verification import (
     cantilever_tip_deflection,
+    cantilever_tip_load_elastica,
     clamped_elastica_load_ratio,
     clamped_elastica_midspan_deflection,
     critical_load_bilinear,
@@ -273,6 +274,39 @@ def test_cantilever_tip_deflection():
     assert cantilever_tip_deflection(P, L, E_, I, kGA=np.inf) == pytest.approx(w_eb)
     kGA = 5e5
     assert cantilever_tip_deflection(P, L, E_, I, kGA) - w_eb == pytest.approx(P * L / kGA)
+
+
+@pytest.mark.parametrize("alpha", [0.5, 1.0, 4.0, 10.0])
+def test_cantilever_tip_load_elastica_against_its_first_integral(alpha):
+    """The shooting solution against the quadrature of the elastica's first integral:
+    theta'^2 / 2 = alpha (sin theta_tip - sin theta) (theta'(1) = 0) gives the length
+    1 = int dtheta / theta', the tip height z = int sin(theta) dtheta / theta', and, with the
+    root moment alpha x_tip = theta'(0), x_tip = sqrt(2 sin(theta_tip) / alpha)."""
+    L, EI = 2.0, 3.0
+    u, w, t0 = cantilever_tip_load_elastica(alpha * EI / L**2, L, EI)
+
+    def integral(f):  # int_0^t0 f(theta) / sqrt(2 alpha (sin t0 - sin theta)) dtheta
+        def smooth(th):  # the 1 / sqrt(t0 - theta) singularity is the quadrature's weight
+            return f(th) * np.sqrt((t0 - th) / (np.sin(t0) - np.sin(th))) if th < t0 else (
+                f(th) / np.sqrt(np.cos(t0)))
+        return quad(smooth, 0.0, t0, weight="alg", wvar=(0.0, -0.5), epsabs=1e-13,
+                    epsrel=1e-13)[0] / np.sqrt(2.0 * alpha)
+
+    assert integral(lambda th: 1.0) == pytest.approx(1.0, rel=1e-9)
+    assert w / L == pytest.approx(integral(np.sin), rel=1e-9)
+    assert 1.0 + u / L == pytest.approx(np.sqrt(2.0 * np.sin(t0) / alpha), rel=1e-9)
+
+
+def test_cantilever_tip_load_elastica_limits():
+    """Small loads: the linear tip deflection P L^3 / 3 EI and slope P L^2 / 2 EI, and the
+    shortening of that cubic shape, -1/2 int w'^2 = -alpha^2 L / 15; and Bisshopp & Drucker's
+    value w / L = 0.3017 at alpha = 1."""
+    L, EI = 1.0, 1.0
+    u, w, t0 = cantilever_tip_load_elastica(1e-3, L, EI)
+    assert w == pytest.approx(1e-3 / 3.0, rel=1e-5)
+    assert t0 == pytest.approx(1e-3 / 2.0, rel=1e-5)
+    assert u == pytest.approx(-1e-6 * L / 15.0, rel=1e-3)
+    assert cantilever_tip_load_elastica(1.0, L, EI)[1] == pytest.approx(0.3017, abs=1e-4)
 
 
 def test_plate_buckling_stress():

@@ -676,10 +676,25 @@ class StaticSolver:
                         for r in roots]
                 dlam = roots[int(np.argmax(dots))]
             step = du_g + dlam * du_t
+            stale = modified and not fresh
+            if stale:
+                st = self.state
+                before = (st.x.copy(), st.d.copy(), st.R.copy(), self.lpf, self.u_total.copy())
             self._apply(step, dlam, tangent=not modified)
+            gn = float(np.max(np.abs(self.residual()))) if self.free.any() else 0.0
+            if stale and gn > gnorm and factorisations < s.max_iterations:
+                # a step with the tangent of an earlier state made the residual grow: undo it and
+                # take it again with the tangent of this state. (Continuing from the worse state
+                # diverged on thin strips: the tangent of the unloaded strip turns the membrane
+                # residual of a bent predictor into bending, 150 -> 1e8 on a cantilever under an
+                # end load, and full Newton had to redo every increment.)
+                st.x, st.d, st.R, self.lpf, self.u_total = before
+                self._refresh(tangent=True)
+                refactor = True
+                g_prev = gnorm
+                continue
             Du = Du + step
             Dl += dlam
-            gn = float(np.max(np.abs(self.residual()))) if self.free.any() else 0.0
             un = math.sqrt(float(np.sum(w * step ** 2)))
             Un = math.sqrt(float(np.sum(w * Du ** 2))) or 1.0
             # at the roundoff floor of the residual the corrections are noise: accept them

@@ -11,7 +11,8 @@ Contents
 - Semicircular clamped arch under a crown point load: symmetric equilibrium path and limit
   point of the geometrically exact (Reissner) planar beam, solved by shooting.
 - Timoshenko cantilever tip deflection, a cantilever rolled up by an end rotation (uniform
-  curvature, any angle), plate buckling stress.
+  curvature, any angle), the large-deflection elastica of a cantilever under a tip load of
+  fixed direction (by shooting), plate buckling stress.
 - Detection of a critical load on a load / end-shortening curve (bilinear intersection).
 """
 
@@ -35,6 +36,7 @@ __all__ = [
     "semicircular_arch_limit_load",
     "cantilever_tip_deflection",
     "cantilever_end_rotation",
+    "cantilever_tip_load_elastica",
     "plate_buckling_stress",
     "critical_load_bilinear",
 ]
@@ -608,6 +610,38 @@ def cantilever_end_rotation(theta, L, EI):
     if theta.ndim == 0:
         return float(u_axial), float(u_transverse), float(EI * theta / L)
     return u_axial, u_transverse, EI * theta / L
+
+
+def _tip_load_shoot(kappa0, alpha):
+    """theta, theta', x, z at s = 1 of theta'' = -alpha cos(theta) from theta(0) = 0,
+    theta'(0) = kappa0 (arc length and coordinates in units of L)."""
+    def rhs(_, y):
+        return (y[1], -alpha * np.cos(y[0]), np.cos(y[0]), np.sin(y[0]))
+
+    sol = solve_ivp(rhs, (0.0, 1.0), (0.0, kappa0, 0.0, 0.0), method="DOP853",
+                    rtol=1e-12, atol=1e-14)
+    return sol.y[:, -1]
+
+
+def cantilever_tip_load_elastica(P, L, EI):
+    """Large deflection of a cantilever under a tip load P of fixed direction, normal to the
+    undeformed axis: the inextensible, shear-rigid elastica (Bisshopp & Drucker 1945).
+
+    With alpha = P L^2 / EI and theta the slope of the axis along the arc length s (in units of
+    L), moment balance gives theta'' = -alpha cos(theta), with theta(0) = 0 at the clamp and
+    theta'(1) = 0 at the free tip (no end moment). It is solved by shooting on the root
+    curvature theta'(0) in [0, alpha] (theta'(0) = alpha x_tip / L <= alpha).
+
+    Returns (u_axial, w, theta_tip): the tip displacement along the undeformed axis (negative:
+    the tip moves towards the clamp), along the load, and the slope at the tip (radians).
+    """
+    # Bisshopp & Drucker, Q. Appl. Math. 3 (1945) 272: EI theta'' = -P cos(theta)
+    alpha = P * L * L / EI
+    if alpha == 0.0:
+        return 0.0, 0.0, 0.0
+    k0 = brentq(lambda k: _tip_load_shoot(k, alpha)[1], 0.0, alpha, xtol=1e-14, rtol=1e-14)
+    theta, _, x, z = _tip_load_shoot(k0, alpha)
+    return float(L * (x - 1.0)), float(L * z), float(theta)
 
 
 def plate_buckling_stress(k, E, nu, t, b):
