@@ -1,6 +1,7 @@
 """Shell verification problems that the method was not tuned for, in one table.
 
-Runs the example case files of the thin strip rolled into a circle, the Scordelis-Lo roof and
+Runs the example case files of the thin strip rolled into a circle, the cantilever under an end
+load, the Scordelis-Lo roof and
 the pinched hemisphere (each with the gradient order its file sets, then with the other one),
 and the hinged roof's snap-through, and prints each result against its closed form or its
 literature and CalculiX references.
@@ -8,7 +9,8 @@ literature and CalculiX references.
     python examples/obstacle_course.py            # about 2 minutes on 2 cores
     python examples/obstacle_course.py --quick    # coarser particles (about 20 s)
 
-Reference values: the closed form of sphshell.verification.cantilever_end_rotation;
+Reference values: the closed form of sphshell.verification.cantilever_end_rotation and the
+elastica of sphshell.verification.cantilever_tip_load_elastica;
 Belytschko et al. (1985) and MacNeal & Harder (1985) for the roof (0.3024 / 0.3086) and the
 hemisphere (0.0924 / 0.094); CalculiX S8R converged values in examples/references/ (0.30192,
 0.09372).
@@ -25,7 +27,7 @@ import numpy as np
 from sphshell.build import build_case
 from sphshell.case import load_case
 from sphshell.runner import run_analysis
-from sphshell.verification import cantilever_end_rotation
+from sphshell.verification import cantilever_end_rotation, cantilever_tip_load_elastica
 
 HERE = Path(__file__).resolve().parent
 
@@ -60,6 +62,20 @@ def rollup(order: int, tmp: Path) -> list[str]:
     return [f"rolled strip 41x3, order {order}", "tip off the circle, 0-2 pi (of L)",
             f"{np.max(tip) * 100:.2f} %", "0 (closed form)",
             f"end moment {m[0]:.4f} at {np.degrees(theta[0]):.1f} deg, {m[-1]:.4f} at 2 pi"]
+
+
+def end_shear(order: int, tmp: Path) -> list[str]:
+    h = _run(HERE / "cantilever_end_shear.toml", {"gradient_order = 2": f"gradient_order = {order}"},
+             tmp, f"end_shear_{order}")
+    L, EI, P = 10.0, 100.0, 4.0
+    err = 0.0
+    for lam, ux, uz in zip(h["time"][1:], h["tip_x"][1:], h["tip_z"][1:]):
+        u, w, _ = cantilever_tip_load_elastica(lam * P, L, EI)
+        err = max(err, float(np.hypot(ux - u, uz - w)) / L)
+    u, w, _ = cantilever_tip_load_elastica(P, L, EI)
+    return [f"cantilever end load 41x5, order {order}", "tip off the elastica, 0-P (of L)",
+            f"{err * 100:.2f} %", f"elastica w = {w:.4f} at P",
+            f"w {(h['tip_z'][-1] / w - 1) * 100:+.2f} % at P"]
 
 
 def roof(order: int, size: tuple[int, int], tmp: Path) -> list[str]:
@@ -104,9 +120,10 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         for order in (2, 1):
             rows.append(rollup(order, Path(tmp)))
+            rows.append(end_shear(order, Path(tmp)))
             rows.append(roof(order, roof_size, Path(tmp)))
             rows.append(hemisphere(order, hemi_size, Path(tmp)))
-            print(*(f"| {' | '.join(r)} |" for r in rows[-3:]), sep="\n", flush=True)
+            print(*(f"| {' | '.join(r)} |" for r in rows[-4:]), sep="\n", flush=True)
         print(f"| {' | '.join(hinged_roof(21 if a.quick else 31, Path(tmp)))} |", flush=True)
 
 

@@ -284,6 +284,7 @@ class StaticSolver:
         self.u_total = np.zeros(5 * n)  # accumulated generalised displacement (for the norm)
         self.threads = default_threads(n)
         self._lu = None
+        self._ds0 = None  # the first arc length (run): the scale of cut-backs under Newton
         self.tangent_current = False
         if settings.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full', got {settings.newton!r}")
@@ -459,7 +460,7 @@ class StaticSolver:
         q = self._load_vector()
         du_t = lu.solve(q)
         ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
-        ds = ds0
+        ds = self._ds0 = ds0
         prev = (s.initial_increment * du_t, s.initial_increment)
         eig_prev, _ = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
         response = s.response if s.response is not None else (lambda sv: sv.lpf)
@@ -510,6 +511,11 @@ class StaticSolver:
             accepted = len(res.lpf)  # converged increments (retries and cut-backs not counted)
             self.step_count = accepted
             arc = math.sqrt(self._norm2(step[0], step[1]))
+            # the branch switch is scaled to the step: under Newton, to the increment just
+            # taken (its ds only counts cut-backs and grows with easy increments: on the rolled
+            # strip it reached 8 ds0 and the switched state was out of reach of Newton)
+            if s.method == "newton":
+                ds_switch = arc
             curve.append((curve[-1][0] + arc, float(response(self))))
             res.iterations.append(iters)
             res.lowest_eigenvalue.append(eig)
@@ -613,7 +619,10 @@ class StaticSolver:
         if land:
             dl = s.lpf_max - self.lpf
         elif fixed_lpf:
-            dl = min(s.initial_increment, s.lpf_max - self.lpf)
+            # load / displacement control: the increment of lambda, cut back with the arc
+            # length (a cut used to leave it unchanged, so a failed increment was retried as is)
+            cut = 1.0 if not self._ds0 or ds <= 0 else min(1.0, ds / self._ds0)
+            dl = min(s.initial_increment * cut, s.lpf_max - self.lpf)
         else:
             dl = ds / math.sqrt(self._norm2(du_t, 1.0))
             # keep going forward along the path
