@@ -33,7 +33,8 @@ from sphshell.cases import STEEL, ColumnCase, euler_column
 from sphshell.explicit import Mechanics
 from sphshell.geometry import rectangular_plate
 from sphshell.model import model_from_geometry
-from sphshell.verification import euler_critical_load_clamped, plate_buckling_stress
+from sphshell.verification import (euler_critical_load_clamped, plate_buckling_coefficient,
+                                   plate_buckling_stress, plate_shear_buckling_coefficient)
 
 EXAMPLE_LOADS = (21526.3, 43432.0, 47229.4)  # examples/column_linear_buckling.py, defaults
 
@@ -206,3 +207,59 @@ def test_unsupported_plate_is_reported():
     mech = Mechanics(m, m.mass, m.rotary_inertia, 0.05, 0.0)
     with pytest.raises(BucklingError):
         linear_buckling(mech, [PrescribedDisplacement(s["x1"], {"ux": -0.01})], k=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# plates the method was not tuned for: a rectangular plate, clamped edges, pure shear
+# (quadratic-consistent gradients, force control: uniform edge tractions, minimal in-plane
+# supports)
+
+
+def _plate_coefficients(kind, nx, ny, a, b=100.0, gradient_order=2, k=3):
+    """Lowest buckling coefficients k = sigma_cr b^2 t / (pi^2 D) of a plate a x b (t = 1) under
+    uniaxial compression along x ("ss": w = 0 on the edges; "clamped": and its rotations) or
+    pure shear ("shear": uniform tau on all edges, w = 0 on them), and the result."""
+    g = rectangular_plate(a, b, nx, ny)
+    s = g.sets
+    m = model_from_geometry(g, 1.0, STEEL, gradient_order=gradient_order)
+    edges = np.unique(np.concatenate([s["x0"], s["x1"], s["y0"], s["y1"]]))
+    mech = Mechanics(m, m.mass, m.rotary_inertia, 0.05, 0.0)
+    if kind == "shear":  # tau = 1 on every edge: total edge forces tau * length * t
+        corner, next_corner = (np.intersect1d(s[e], s["y0"]) for e in ("x0", "x1"))
+        conds = [Support(edges, ("uz",)), Support(corner, ("ux", "uy")),
+                 Support(next_corner, ("uy",)),
+                 Force(s["x1"], (0.0, b, 0.0), distributed=True),
+                 Force(s["x0"], (0.0, -b, 0.0), distributed=True),
+                 Force(s["y1"], (a, 0.0, 0.0), distributed=True),
+                 Force(s["y0"], (-a, 0.0, 0.0), distributed=True)]
+        stress = 1.0
+    else:  # sigma = 1 on x0 and x1
+        dofs = ("uz",) if kind == "ss" else ("uz", "r1", "r2")
+        conds = [Support(edges, dofs), Support([s["x0"][ny // 2]], ("ux", "uy")),
+                 Support([s["x1"][ny // 2]], ("uy",)),
+                 Force(s["x1"], (-b, 0.0, 0.0), distributed=True),
+                 Force(s["x0"], (b, 0.0, 0.0), distributed=True)]
+        stress = 1.0
+    r = linear_buckling(mech, conds, k=k)
+    return r.factors * stress / plate_buckling_stress(1.0, STEEL.E, STEEL.nu, 1.0, b), r, m, s
+
+
+def test_rectangular_plate_buckles_in_two_half_waves():
+    """a / b = 1.5, simply supported: the lowest mode has two half-waves along the load
+    (k = (2/1.5 + 1.5/2)^2 = 4.3403), the next one (k = 4.6944). Measured at 46 x 31:
+    4.3482 (+0.18 %) and 4.6836 (-0.23 %); 61 x 41: 4.3370 (-0.08 %) / 4.6819 (-0.27 %)."""
+    kk, r, m, s = _plate_coefficients("ss", 46, 31, 150.0)
+    assert kk[0] == pytest.approx(plate_buckling_coefficient(1.5, 2), rel=0.005)
+    assert kk[1] == pytest.approx(plate_buckling_coefficient(1.5, 1), rel=0.005)
+    centre = np.flatnonzero(np.isclose(m.positions[:, 1], 50.0))
+    line = r.displacements[0][centre[np.argsort(m.positions[centre, 0])], 2]
+    inner = line[1:-1]
+    assert np.count_nonzero(np.diff(np.sign(inner[np.abs(inner) > 1e-3 * np.abs(inner).max()]))) == 1
+
+
+def test_plate_under_pure_shear():
+    """Simply supported square plate under uniform shear against the double sine series
+    (k_s = 9.3245, Kirchhoff). Measured: 9.3869 / 9.3021 / 9.2787 at 21 / 31 / 41 (+0.67 /
+    -0.24 / -0.49 %)."""
+    kk, *_ = _plate_coefficients("shear", 31, 31, 100.0)
+    assert kk[0] == pytest.approx(plate_shear_buckling_coefficient(1.0, 24), rel=0.005)

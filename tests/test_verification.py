@@ -13,7 +13,9 @@ from sphshell.verification import (
     critical_load_bilinear,
     euler_critical_load_clamped,
     haringx_critical_load,
+    plate_buckling_coefficient,
     plate_buckling_stress,
+    plate_shear_buckling_coefficient,
     semicircular_arch_limit_load,
     semicircular_arch_path,
     timoshenko_critical_load,
@@ -371,3 +373,24 @@ def test_critical_load_bilinear_imperfect_column():
     assert P_c < P_far < Pcr
     with pytest.raises(ValueError):
         critical_load_bilinear(disp, load, post_range=(1e6, 2e6))
+
+
+def test_plate_buckling_coefficient_uniaxial():
+    assert plate_buckling_coefficient(1.0) == pytest.approx(4.0)
+    # at a / b = sqrt(2) the modes of one and two half-waves have the same load, k = 4.5
+    r2 = np.sqrt(2.0)
+    assert plate_buckling_coefficient(r2, 1) == pytest.approx(4.5)
+    assert plate_buckling_coefficient(r2, 2) == pytest.approx(4.5)
+    assert plate_buckling_coefficient(1.5) == pytest.approx(plate_buckling_coefficient(1.5, 2))
+    assert plate_buckling_coefficient(1.5) == pytest.approx(4.3403, abs=1e-4)
+    assert plate_buckling_coefficient(7.3) >= 4.0 and plate_buckling_coefficient(7.3) < 4.01
+
+
+def test_plate_shear_buckling_coefficient():
+    """The double sine series converges (square plate: 9.3245) and reproduces the classical
+    values 9.34 (square) and 6.55 (a / b = 2) of Timoshenko & Gere / Stein & Neff to their
+    quoted digits."""
+    k16, k24 = (plate_shear_buckling_coefficient(1.0, n) for n in (16, 24))
+    assert abs(k16 / k24 - 1) < 3e-5
+    assert k24 == pytest.approx(9.34, abs=0.02)
+    assert plate_shear_buckling_coefficient(2.0, 24) == pytest.approx(6.55, abs=0.01)

@@ -12,7 +12,8 @@ Contents
   point of the geometrically exact (Reissner) planar beam, solved by shooting.
 - Timoshenko cantilever tip deflection, a cantilever rolled up by an end rotation (uniform
   curvature, any angle), the large-deflection elastica of a cantilever under a tip load of
-  fixed direction (by shooting), plate buckling stress.
+  fixed direction (by shooting), plate buckling stress and coefficients (uniaxial compression;
+  pure shear by a double sine series).
 - Detection of a critical load on a load / end-shortening curve (bilinear intersection).
 """
 
@@ -38,6 +39,8 @@ __all__ = [
     "cantilever_end_rotation",
     "cantilever_tip_load_elastica",
     "plate_buckling_stress",
+    "plate_buckling_coefficient",
+    "plate_shear_buckling_coefficient",
     "critical_load_bilinear",
 ]
 
@@ -664,6 +667,50 @@ def plate_buckling_stress(k, E, nu, t, b):
     D = E * t**3 / (12.0 * (1.0 - nu**2))  # flexural rigidity of the plate
     # Timoshenko & Gere, Theory of Elastic Stability, Sec. 9.2 (sigma_cr = k pi^2 D / (b^2 t))
     return k * np.pi**2 * D / (b**2 * t)
+
+
+def plate_buckling_coefficient(aspect, half_waves=None):
+    """Buckling coefficient k of a simply supported plate a x b under uniaxial compression
+    along a (aspect = a / b): min over m of (m b / a + a / (m b))^2, or that of the mode with
+    ``half_waves`` = m half-waves along a (one across)."""
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 9.2, Eq. (9-8)
+    if half_waves is not None:
+        m = float(half_waves)
+        return (m / aspect + aspect / m) ** 2
+    m_best = max(1, int(np.floor(aspect)))
+    return min((m / aspect + aspect / m) ** 2 for m in (m_best, m_best + 1))
+
+
+def _sine_series_coupling(m, p):
+    """int_0^pi cos(m u) sin(p u) du."""
+    return 0.0 if (m + p) % 2 == 0 else 2.0 * p / (p * p - m * m)
+
+
+def plate_shear_buckling_coefficient(aspect, terms=20):
+    """Buckling coefficient k_s = tau_cr b^2 t / (pi^2 D) of a simply supported plate a x b
+    (aspect = a / b >= 1) under pure shear, by the Ritz method with the double sine series
+    w = sum a_mn sin(m pi x / a) sin(n pi y / b), m, n <= terms.
+
+    The second variation int D (lap w)^2 + 2 N_xy w_x w_y = 0 gives A c = -N_xy B c with A
+    diagonal (the bending energy of each term) and B coupling the terms with m + p and n + q
+    odd; the critical N_xy is 1 / the largest eigenvalue of A^-1 B (they come in +/- pairs: the
+    sign of the shear does not matter). 20 terms give 9.3246 for the square plate, 24 give
+    9.3245 (the often-quoted 9.34 is Timoshenko's shorter series).
+    """
+    # Timoshenko & Gere, Theory of Elastic Stability, Sec. 9.7 (energy method, double series)
+    a, b = float(aspect), 1.0
+    modes = [(m, n) for m in range(1, terms + 1) for n in range(1, terms + 1)]
+    A = np.array([(a * b / 4.0) * np.pi ** 4 * (m * m / (a * a) + n * n / (b * b)) ** 2
+                  for m, n in modes])
+    B = np.zeros((len(modes), len(modes)))
+    for i, (m, n) in enumerate(modes):
+        for j, (p, q) in enumerate(modes):
+            if (m + p) % 2 and (n + q) % 2:
+                B[i, j] = (m * q * _sine_series_coupling(m, p) * _sine_series_coupling(q, n)
+                           + n * p * _sine_series_coupling(p, m) * _sine_series_coupling(n, q))
+    inv_sqrt = 1.0 / np.sqrt(A)  # symmetric form A^-1/2 B A^-1/2 (D = 1)
+    mu = np.linalg.eigvalsh(inv_sqrt[:, None] * B * inv_sqrt[None, :])
+    return float(b * b / (np.pi ** 2 * mu.max()))
 
 
 # ----------------------------------------------------------------------------------------------
