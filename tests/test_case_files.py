@@ -88,6 +88,13 @@ def test_bad_input_names_the_key(mutate, key):
     assert "\n" not in msg
 
 
+def test_a_plot_may_draw_the_time_column():
+    """time (a static analysis's lambda) is the history's first column: a plot may use it."""
+    data = small_case()
+    data["output"]["plots"].append({"x": "tip_w", "y": "time"})
+    validate_case(data, "ok.toml")
+
+
 def test_set_selection(tmp_path):
     data = small_case()
     data["sets"].update({

@@ -375,8 +375,8 @@ class Case(Strict):
                                      f"'{c.amplitude}' (defined: {', '.join(sorted(known_amps))})")
         hist = set(history_columns(self.output.history))
         for i, p in enumerate(self.output.plots):
-            for ax in ("x", "y"):
-                if getattr(p, ax) not in hist:
+            for ax in ("x", "y"):  # the first column, time (static: lambda), may be drawn too
+                if getattr(p, ax) not in hist | {"time"}:
                     raise ValueError(f"output.plots[{i}].{ax}: no history column named "
                                      f"'{getattr(p, ax)}' (columns: {', '.join(sorted(hist))})")
         for key in ("critical_load", "limit_load"):
