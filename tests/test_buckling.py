@@ -23,6 +23,8 @@
     tuned coefficient is not evidence of accuracy; the tests use the default.
 """
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -257,9 +259,32 @@ def test_rectangular_plate_buckles_in_two_half_waves():
     assert np.count_nonzero(np.diff(np.sign(inner[np.abs(inner) > 1e-3 * np.abs(inner).max()]))) == 1
 
 
+def _calculix_plate(problem, element="S8R", mesh="80x80"):
+    """k1 of a plate problem from examples/references/plate_buckling_calculix.csv."""
+    path = Path(__file__).resolve().parents[1] / "examples" / "references" / \
+        "plate_buckling_calculix.csv"
+    for line in path.read_text().splitlines()[1:]:
+        row = line.split(",")
+        if not line.startswith("#") and row[:3] == [problem, element, mesh]:
+            return float(row[3])
+    raise KeyError(problem)
+
+
 def test_plate_under_pure_shear():
-    """Simply supported square plate under uniform shear against the double sine series
-    (k_s = 9.3245, Kirchhoff). Measured: 9.3869 / 9.3021 / 9.2787 at 21 / 31 / 41 (+0.67 /
-    -0.24 / -0.49 %)."""
+    """Simply supported square plate under uniform shear. References: the double sine series
+    (Kirchhoff, k_s = 9.3245) and CalculiX S8R 80 x 80 with the same soft support (w = 0 only,
+    9.2459; with the rotation about the edge normal fixed as well: 9.3046). Measured: 9.3869 /
+    9.3021 / 9.2787 at 21 / 31 / 41, i.e. +1.52 / +0.61 / +0.36 % of CalculiX."""
     kk, *_ = _plate_coefficients("shear", 31, 31, 100.0)
     assert kk[0] == pytest.approx(plate_shear_buckling_coefficient(1.0, 24), rel=0.005)
+    assert kk[0] == pytest.approx(_calculix_plate("ss_shear"), rel=0.01)
+
+
+def test_clamped_plate_against_calculix():
+    """Square plate with all edges clamped under uniaxial compression: k = 10.07 (Levy 1942,
+    Kirchhoff); CalculiX S8R 10.298 / 10.160 / 10.105 / 10.078 at 10^2 ... 80^2 elements, S4
+    10.056 at 80^2. Measured: 10.077 / 9.955 / 9.967 at 21 / 31 / 41 particles a side, -0.0 /
+    -1.2 / -1.1 % of the finest S8R: the clamped plate is about 1 % soft (not within 1 %)."""
+    kk, *_ = _plate_coefficients("clamped", 31, 31, 100.0)
+    assert kk[0] == pytest.approx(_calculix_plate("clamped_compression"), rel=0.015)
+    assert kk[0] == pytest.approx(10.07, rel=0.015)
