@@ -196,3 +196,46 @@ def test_hinged_roof_calculix_run_passes_the_limit_point(tmp_path):
     row = json.loads(r.stdout)[0]
     assert 2200.0 < row["limit_load_N"] < 2300.0 and 9.0 < row["limit_w_mm"] < 12.0
     assert row["equilibrium_error"] < 1e-5 and row["asymmetry_mm"] < 1e-6
+
+
+def _load_module(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, mod)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.mark.parametrize("quadratic", [True, False])
+def test_plate_buckling_edge_loads_are_the_unit_tractions(quadratic):
+    """benchmarks/calculix_plate_buckling.py: the consistent nodal forces of each edge add up
+    to 1 MPa x t x b = 100 N (compression: x edges only, pushing in; shear: all four edges,
+    no net force), also on a graded mesh (no ccx needed)."""
+    import numpy as np
+    pb = _load_module("calculix_plate_buckling")
+    for grade in (0.0, 0.9):
+        comp = np.array(list(pb.loads("compression", 4, quadratic, grade=grade).values()))
+        assert np.abs(comp[:, 0]).sum() == pytest.approx(200.0) and np.allclose(comp[:, 1], 0)
+        assert comp[:, 0].sum() == pytest.approx(0.0, abs=1e-9)
+        shear = np.array(list(pb.loads("shear", 4, quadratic, grade=grade).values()))
+        assert shear.sum(axis=0) == pytest.approx([0.0, 0.0], abs=1e-9)
+        assert np.abs(shear).sum() == pytest.approx(400.0)
+
+
+@pytest.mark.skipif(shutil.which("ccx") is None, reason="CalculiX (ccx) not installed")
+def test_plate_buckling_calculix_run_gives_the_soft_support_value():
+    """10 x 10 S8R, simply supported (w = 0 only): k = 3.9635 (converged 3.9653, 0.87 % under
+    the Kirchhoff 4: the soft support of a Reissner-Mindlin plate)."""
+    pb = _load_module("calculix_plate_buckling")
+    row = pb.run("ss_compression", 10)
+    assert row["k"][0] == pytest.approx(3.9635, rel=1e-3)
+
+
+def test_nonlinear_hemisphere_deck_has_the_halved_quarter_loads():
+    """benchmarks/calculix_hemisphere_nonlinear.py: the quarter deck carries P_MAX / 2 = 200
+    outward along x and inward along y, under NLGEOM (no ccx needed)."""
+    hn = _load_module("calculix_hemisphere_nonlinear")
+    deck = hn.deck(2)
+    loads = [s.replace(" ", "").split(",") for s in _section(deck, "*CLOAD") if s.strip()]
+    assert sorted((int(d), float(v)) for _, d, v in loads) == [(1, 200.0), (2, -200.0)]
+    assert "NLGEOM" in deck.upper()

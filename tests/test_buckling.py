@@ -273,8 +273,9 @@ def _calculix_plate(problem, element="S8R", mesh="80x80"):
 def test_plate_under_pure_shear():
     """Simply supported square plate under uniform shear. References: the double sine series
     (Kirchhoff, k_s = 9.3245) and CalculiX S8R 80 x 80 with the same soft support (w = 0 only,
-    9.2459; with the rotation about the edge normal fixed as well: 9.3046). Measured: 9.3869 /
-    9.3021 / 9.2787 at 21 / 31 / 41, i.e. +1.52 / +0.61 / +0.36 % of CalculiX."""
+    9.2459, converged to 5 digits; with the rotation about the edge normal fixed as well:
+    9.3046). Measured: 9.3869 / 9.3021 / 9.2787 at 21 / 31 / 41, i.e. +1.52 / +0.61 / +0.36 %
+    of CalculiX."""
     kk, *_ = _plate_coefficients("shear", 31, 31, 100.0)
     assert kk[0] == pytest.approx(plate_shear_buckling_coefficient(1.0, 24), rel=0.005)
     assert kk[0] == pytest.approx(_calculix_plate("ss_shear"), rel=0.01)
@@ -282,9 +283,11 @@ def test_plate_under_pure_shear():
 
 def test_clamped_plate_against_calculix():
     """Square plate with all edges clamped under uniaxial compression: k = 10.07 (Levy 1942,
-    Kirchhoff); CalculiX S8R 10.298 / 10.160 / 10.105 / 10.078 at 10^2 ... 80^2 elements, S4
-    10.056 at 80^2. Measured: 10.077 / 9.955 / 9.967 at 21 / 31 / 41 particles a side, -0.0 /
-    -1.2 / -1.1 % of the finest S8R: the clamped plate is about 1 % soft (not within 1 %)."""
+    Kirchhoff); CalculiX S8R converges slowly on uniform meshes (10.298 / 10.160 / 10.105 /
+    10.078 at 10^2 ... 80^2 elements) and gives 10.0525 on an 80^2 mesh graded towards the edges
+    (10.051 +- 0.002 extrapolated). Measured: 10.077 / 9.955 / 9.967 at 21 / 31 / 41 particles a
+    side, +0.25 / -0.97 / -0.85 % of the graded S8R: about 1 % soft."""
     kk, *_ = _plate_coefficients("clamped", 31, 31, 100.0)
-    assert kk[0] == pytest.approx(_calculix_plate("clamped_compression"), rel=0.015)
+    assert kk[0] == pytest.approx(_calculix_plate("clamped_compression", mesh="80x80 graded 0.95"),
+                                  rel=0.012)
     assert kk[0] == pytest.approx(10.07, rel=0.015)

@@ -115,3 +115,18 @@ def test_bad_case_exits_2_with_one_line_and_writes_nothing(tmp_path):
 def test_version():
     r = sphshell("--version")
     assert r.returncode == 0 and r.stdout.startswith("sphshell ")
+
+
+def test_hourglass_share_and_its_warning():
+    """The summary reports the hourglass control's share of the stored energy and warns above
+    10 % (the counterpart of Abaqus's artificial-to-internal energy check)."""
+    from types import SimpleNamespace
+
+    from sphshell.runner import format_summary, hourglass_share
+    assert hourglass_share(SimpleNamespace(internal=9.0, hourglass=1.0)) == 0.1
+    assert hourglass_share(SimpleNamespace(internal=0.0, hourglass=0.0)) is None
+    base = {"case": "c", "analysis": "static", "status": "completed", "increments": 3,
+            "lpf_reached": 1.0, "wall_time_s": 1.0}
+    quiet = format_summary({**base, "hourglass_share": 0.08})
+    assert "hourglass energy: 8.0 % of the stored energy" in quiet and "warning" not in quiet
+    assert "warning: the hourglass control" in format_summary({**base, "hourglass_share": 0.2})

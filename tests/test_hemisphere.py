@@ -74,3 +74,65 @@ def test_hemisphere_example_against_calculix(run_variant):
     # the load pairs are equivalent by symmetry; the discrete model's 90 degree asymmetry is
     # 0.23 % here (0.09 % with the membrane-scaled penalty, 0.04 % at 13 x 64)
     assert out == pytest.approx(inward, rel=3e-3)
+
+
+# ---------------------------------------------------------------------------------------------
+# large deflection (examples/hemisphere_large_deflection.toml): loads 400 at each point, the
+# equator's points moving by 40 to 80 % of R; CalculiX S8R quarter 48 x 48 NLGEOM reference
+# (examples/references/hemisphere_nonlinear_calculix.csv: 4.0754 / 8.1533 at P = 400)
+
+LARGE = ROOT / "examples" / "hemisphere_large_deflection.toml"
+
+
+def _calculix_path():
+    import numpy as np
+    return np.loadtxt(ROOT / "examples" / "references" / "hemisphere_nonlinear_calculix.csv",
+                      delimiter=",", comments="#", skiprows=1)
+
+
+def _large(run_variant, n_meridian, n_circ, increment):
+    summary, h = run_variant(LARGE, [("n_meridian = 25", f"n_meridian = {n_meridian}"),
+                                     ("n_circ = 128", f"n_circ = {n_circ}"),
+                                     ("initial_increment = 0.005",
+                                      f"initial_increment = {increment}")],
+                             f"hemisphere_large_{n_circ}")
+    assert summary["status"] == "completed" and summary["lpf_reached"] == pytest.approx(1.0)
+    return summary, h
+
+
+def test_large_deflection_path_is_followed_to_the_full_load(run_variant):
+    """13 x 64 (spacing 24 t), arc length in 8 increments: the path reaches the full load with
+    the two load pairs moving apart (outward 2.877, inward 4.605 at P = 400; CalculiX 4.075 /
+    8.153: this coarse model is far too stiff, 25 x 128 is within 7 / 12 %, see the slow test),
+    the first increment (P = 8) is 2 % softer than the linear model at 13 x 64 (CalculiX: 3.6 %
+    softer at P = 10). The hourglass control holds half of the stored energy, which the run
+    summary flags (16 % at 25 x 128). (The work of the loads is not checked here: the trapezoid
+    rule over 8 increments of this curved path misses 2.1 % of it, 0.75 % over 14.)"""
+    import numpy as np
+    from sphshell.runner import format_summary
+    summary, h = _large(run_variant, 13, 64, 0.02)
+    u_out, u_in = h["outward_displacement"][-1], h["inward_displacement"][-1]
+    assert u_out == pytest.approx(2.877, rel=0.01) and u_in == pytest.approx(4.605, rel=0.01)
+    P = 400.0 * h["time"]
+    assert np.all(np.diff(P) > 0) and np.all(np.diff(h["outward_displacement"]) > 0)
+    assert np.all(np.diff(h["inward_displacement"]) > 0)
+    secant = h["outward_displacement"][1] / P[1] * 2.0
+    assert secant / (0.644 * CALCULIX) == pytest.approx(0.98, abs=0.01)
+    ref = _calculix_path()
+    assert u_out < np.interp(400.0, ref[:, 0], ref[:, 1])  # stiff, as in the linear range
+    assert summary["hourglass_share"] == pytest.approx(0.50, abs=0.03)
+    assert "warning: the hourglass control holds more than 10 %" in format_summary(summary)
+
+
+@pytest.mark.slow
+def test_large_deflection_against_calculix(run_variant):
+    """25 x 128 (the example; about 9 minutes): measured at P = 400 outward 3.780 (-7.3 %) and
+    inward 7.160 (-12.2 %) against CalculiX, -3.7 % in the linear range: the stiffness error of
+    the coarse thin-shell model grows with the deformation (13 x 64: -29 / -43 %)."""
+    import numpy as np
+    summary, h = _large(run_variant, 25, 128, 0.005)
+    ref = _calculix_path()
+    P = 400.0 * h["time"]
+    for col, name, tol in ((1, "outward_displacement", 0.08), (2, "inward_displacement", 0.13)):
+        ratio = h[name][1:] / np.interp(P[1:], ref[:, 0], ref[:, col])
+        assert np.all(ratio < 1.0) and np.all(ratio > 1.0 - tol)

@@ -54,6 +54,18 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
     }
 
 
+HOURGLASS_SHARE_WARNING = 0.10  # hourglass / stored energy above which the run is flagged
+
+
+def hourglass_share(energies) -> float | None:
+    """The hourglass control's share of the stored energy, E_hg / (E_strain + E_hg): the
+    counterpart of Abaqus's artificial-to-internal energy ratio (ALLAE / ALLIE), for which a few
+    per cent is the usual limit. Large values mean the penalty carries load: the particles are
+    too coarse for the deformation and the answer is too stiff. None without stored energy."""
+    stored = energies.internal + energies.hourglass
+    return energies.hourglass / stored if stored > 0 else None
+
+
 def _ke_ratio(header, data):
     """Largest kinetic/internal energy ratio once the internal energy is 1 % of its maximum."""
     if "energy_kinetic" not in header or len(data) == 0:
@@ -208,6 +220,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
         "wall_time_s": wall, "dt_final": solver.dt, "time_step_changes": solver.step_changes,
         "energies": e.as_dict(),
         "energy_balance_error": e.relative_balance_error,
+        "hourglass_share": hourglass_share(e),
         "kinetic_to_internal_max": _ke_ratio(header, data),
         "history": history_extremes(columns, data),
         "plots": [p.model_dump() for p in case.output.plots],
@@ -260,6 +273,14 @@ def format_summary(summary: dict) -> str:
     if summary.get("kinetic_to_internal_max") is not None and math.isfinite(
             summary["kinetic_to_internal_max"]):
         lines.append(f"max kinetic/internal energy: {summary['kinetic_to_internal_max']:.3g}")
+    share = summary.get("hourglass_share")
+    if share is not None:
+        lines.append(f"hourglass energy: {100 * share:.1f} % of the stored energy")
+        if share > HOURGLASS_SHARE_WARNING:
+            lines.append(f"warning: the hourglass control holds more than "
+                         f"{100 * HOURGLASS_SHARE_WARNING:.0f} % of the stored energy: the "
+                         f"particles are too coarse for this deformation and the answer is too "
+                         f"stiff (refine them)")
     return "\n".join(lines)
 
 
@@ -346,8 +367,9 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
                "hourglass_normal": built.model.hourglass_normal, "status": status,
                "time_column": "load proportionality factor lambda",
                "increments": solver.step_count, "lpf_reached": solver.lpf, "wall_time_s": wall,
-               "energies": solver.energies.as_dict(), "plots": [p.model_dump() for p in
-                                                                  case.output.plots],
+               "energies": solver.energies.as_dict(),
+               "hourglass_share": hourglass_share(solver.energies),
+               "plots": [p.model_dump() for p in case.output.plots],
                "history": history_extremes(columns, data)}
     if res is not None:
         summary["message"] = res.message
