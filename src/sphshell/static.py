@@ -112,21 +112,30 @@ class UnderSupportedError(ValueError):
 DOF_NAMES = ("ux", "uy", "uz", "r1", "r2")
 
 
-def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int):
-    """Raise UnderSupportedError naming the DOFs of a zero-stiffness mode of K_FF, if any."""
+def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int) -> np.ndarray | None:
+    """Raise UnderSupportedError naming the DOFs of a zero-stiffness mode of K_FF, if any.
+
+    Returns the fill-reducing ordering that the check's factorisation chose for the pattern of
+    K_FF (see :func:`fill_reducing_order`), or None where that factorisation failed."""
     diag = float(np.max(np.abs(K_ff.diagonal()))) or 1.0
     sigma = -1e-6 * diag
     K = K_ff.tocsc()
+    shifted = K.copy()  # K - sigma I with the pattern of K, stored zeros included (a sparse
+    shifted.setdiag(K.diagonal() - sigma)  # difference would drop them, and the ordering too)
     try:
         # shift-invert with the factors of factorize (minimum degree on K + K^T: eigsh's own
         # splu with the default ordering took 3x longer, 9.8 s on a 41 x 49 roof)
-        lu = factorize(K - sigma * sp.identity(K.shape[0], format="csc"))
+        lu = factorize(shifted)
+    except RuntimeError:
+        return None
+    order = np.argsort(lu.perm_c)
+    try:
         OPinv = spla.LinearOperator(K.shape, matvec=lu.solve, dtype=float)
         vals, vecs = spla.eigsh(K, k=1, sigma=sigma, which="LM", OPinv=OPinv)
     except (RuntimeError, spla.ArpackNoConvergence):
-        return
+        return order
     if vals[0] > 1e-9 * diag:
-        return
+        return order
     full = np.zeros(5 * n)
     full[free] = vecs[:, 0]
     share = (full.reshape(n, 5) ** 2).sum(axis=0)
@@ -149,9 +158,11 @@ def factorize(K: sp.spmatrix):
 def fill_reducing_order(pattern: sp.spmatrix) -> np.ndarray:
     """SuperLU's minimum-degree ordering on A + A^T of a sparsity pattern (every stored entry,
     zero or not), as p with A[p][:, p] the reordered matrix: from the LU of a diagonally
-    dominant matrix of that pattern, as splu offers no ordering on its own. (The tangent of the
-    reference state has stored zeros, e.g. its geometric stiffness, that later states fill:
-    an ordering of its non-zeros alone doubled the factorisation time of a 13 x 139 arch.)"""
+    dominant matrix of that pattern, as splu offers no ordering on its own (the static solver
+    takes it from the factorisation of its support check instead, when there is one). The
+    tangent of the reference state has stored zeros, e.g. its geometric stiffness, that later
+    states fill: an ordering of its non-zeros alone doubled the factorisation time of a
+    13 x 139 arch."""
     A = sp.csc_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
                       shape=pattern.shape)
     A = A + sp.diags(np.asarray(abs(A).sum(axis=0)).ravel() + 1.0, format="csc")
@@ -300,8 +311,8 @@ class StaticSolver:
         self.force_floor = (4.0 * np.finfo(float).eps * float(np.max(np.abs(model.positions)))
                             * max(float(diag[:, :3].max()), float(diag[:, 3:].max()) / Lc))
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
-        check_supported(self._Kff(), self.free, n)
-        self._blocks.set_ordering(fill_reducing_order(self._Kff()))
+        order = check_supported(self._Kff(), self.free, n)  # its factorisation's ordering
+        self._blocks.set_ordering(fill_reducing_order(self._Kff()) if order is None else order)
 
     # ------------------------------------------------------------------ state
     def _fixed_rotations(self) -> np.ndarray:
