@@ -321,3 +321,37 @@ def test_modified_newton_rejects_a_stale_step_that_raises_the_residual():
     for _ in range(2):
         ok, iterations, _ = sv._increment(0.0, (np.zeros(int(sv.free.sum())), 0.0))
         assert ok and iterations <= 12  # measured 8
+
+
+def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch):
+    """Ctrl-C in the middle of the arch's arc-length path (past its limit point) leaves a
+    checkpoint of the last converged increment; --resume continues from it and reproduces the
+    uninterrupted run's history and limit load."""
+    import sphshell.static as static
+    from sphshell.runner import run_analysis
+    case = ROOT / "examples" / "semicircular_arch_static.toml"
+    built = build_case(load_case(case), case)
+    whole = run_analysis(built, tmp_path / "whole", progress=False)
+    ref = np.genfromtxt(tmp_path / "whole" / "history.csv", delimiter=",", skip_header=1)
+
+    real, calls = static.StaticSolver._increment, {"n": 0}
+
+    def interrupted(self, *args, **kw):
+        calls["n"] += 1
+        if calls["n"] == 16:  # lambda about 0.5, past the limit point
+            raise KeyboardInterrupt
+        return real(self, *args, **kw)
+
+    monkeypatch.setattr(static.StaticSolver, "_increment", interrupted)
+    first = run_analysis(built, tmp_path / "cut", progress=False, checkpoint_every=0.0)
+    assert first["status"] == "interrupted" and (tmp_path / "cut" / "checkpoint.npz").exists()
+    cut = np.genfromtxt(tmp_path / "cut" / "history.csv", delimiter=",", skip_header=1)
+    assert 5 < len(cut) < len(ref)
+    monkeypatch.setattr(static.StaticSolver, "_increment", real)
+    resumed = run_analysis(built, tmp_path / "cut", progress=False, resume=True)
+    assert resumed["status"] == "completed"
+    again = np.genfromtxt(tmp_path / "cut" / "history.csv", delimiter=",", skip_header=1)
+    assert again.shape == ref.shape
+    assert np.allclose(again, ref, rtol=1e-9, atol=1e-9)
+    assert resumed["limit_load"]["value"] == pytest.approx(whole["limit_load"]["value"],
+                                                          rel=1e-9)

@@ -1,6 +1,8 @@
-"""Checkpoints of an explicit run: the state, the energy accumulators and the output positions,
-written atomically (temporary file, fsync, rename) so that a run killed at any moment can be
-resumed from the last complete checkpoint and reproduce the uninterrupted history exactly.
+"""Checkpoints of an explicit run (the state, the energy accumulators and the output positions)
+and of a static run (the path-following loop's state after a converged increment, and the
+output positions), written atomically (temporary file, fsync, rename) so that a run killed at
+any moment can be resumed from the last complete checkpoint and reproduce the uninterrupted
+history.
 """
 
 from __future__ import annotations
@@ -39,6 +41,20 @@ def save_checkpoint(directory: Path, solver, meta: dict) -> Path:
     return path
 
 
+def save_static_checkpoint(directory: Path, arrays: dict, scalars: dict, meta: dict) -> Path:
+    """Write DIR/checkpoint.npz atomically for a static run: the arrays and the JSON-able
+    scalars of a static.PathState, and the output bookkeeping ``meta``."""
+    path = directory / CHECKPOINT
+    tmp = directory / (CHECKPOINT + ".tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, **arrays, path_scalars=np.array(json.dumps(scalars)),
+                 meta=np.array(json.dumps({**meta, "analysis": "static"})))
+        fh.flush()
+        os.fsync(fh.fileno())
+    os.replace(tmp, path)
+    return path
+
+
 def load_checkpoint(directory: Path, digest: str):
     """Read DIR/checkpoint.npz; returns (arrays dict, meta dict)."""
     path = directory / CHECKPOINT
@@ -50,6 +66,8 @@ def load_checkpoint(directory: Path, digest: str):
     except (OSError, ValueError) as exc:
         raise CheckpointError(f"{path}: unreadable checkpoint ({exc})") from None
     meta = json.loads(str(data.pop("meta")))
+    if "path_scalars" in data:
+        meta["path_scalars"] = json.loads(str(data.pop("path_scalars")))
     if meta.get("case_digest") != digest:
         raise CheckpointError(f"{path}: the checkpoint belongs to a different case file; "
                               f"resume with the case that started the run")

@@ -16,7 +16,8 @@ import numpy as np
 from . import __version__
 from .build import BuiltCase
 from .case import HistorySpec
-from .checkpoint import case_digest, load_checkpoint, restore, save_checkpoint
+from .checkpoint import (CheckpointError, case_digest, load_checkpoint, restore, save_checkpoint,
+                         save_static_checkpoint)
 from .explicit import DivergenceError, ExplicitSolver
 from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns,
                       history_extremes, limit_load, make_plots, preload_postprocessing,
@@ -302,10 +303,15 @@ def _response(case, sets):
     return None
 
 
-def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
+def run_static_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = False,
+                    checkpoint_every: float = 30.0) -> dict:
     """Static path (Newton or arc length); history rows are converged increments and the
-    ``time`` column is the load proportionality factor lambda."""
-    from .static import StaticSettings, StaticSolver
+    ``time`` column is the load proportionality factor lambda.
+
+    The loop's state after the last converged increment is written to a checkpoint at most
+    every ``checkpoint_every`` seconds and at Ctrl-C; ``resume=True`` continues from ``out``'s
+    checkpoint with the increments an uninterrupted run would take."""
+    from .static import PathState, StaticSettings, StaticSolver
     case = built.case
     sp = case.static
     settings = StaticSettings(lpf_max=sp.lpf_max, method=sp.method,
@@ -323,14 +329,41 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
         solver = StaticSolver(built.model, built.conditions, settings)
     except UnderSupportedError as exc:
         raise CaseError(built.file, "supports", str(exc)) from None
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "case.toml").write_text(built.file.read_text(encoding="utf-8"), encoding="utf-8")
+    case_text = built.file.read_text(encoding="utf-8")
+    digest = case_digest(case_text)
+    start = None
+    book = {"case_digest": digest, "history_rows": 0, "fields": [], "next_field": 0.0}
+    if resume:
+        data, book = load_checkpoint(out, digest)
+        if book.get("analysis") != "static":
+            raise CheckpointError(f"{out}: the checkpoint is not a static run's")
+        start = PathState.from_saved(data, book.pop("path_scalars"))
+        _truncate_history(out / "history.csv", book["history_rows"])
+    else:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "case.toml").write_text(case_text, encoding="utf-8")
     requests = history_requests(case)
     columns = history_columns(requests)
-    hist = HistoryWriter(out / "history.csv", columns)
-    fields = FieldWriter(out, built.model)
+    hist = HistoryWriter(out / "history.csv", columns, append=resume)
+    fields = FieldWriter(out, built.model, [tuple(e) for e in book["fields"]])
     f_every = case.output.field_interval or sp.lpf_max / 20.0
-    nxt = [0.0]
+    nxt = [book["next_field"]]
+    rows = [book["history_rows"] if resume else 0]  # data rows written (the header not counted)
+    latest = [None]  # the last converged increment's checkpoint, serialised
+    saved_at = [time.perf_counter()]
+
+    def write_checkpoint():
+        if latest[0] is not None:
+            arrays, scalars, meta = latest[0]
+            save_static_checkpoint(out, arrays, scalars, meta)
+            saved_at[0] = time.perf_counter()
+
+    def keep(path_state):
+        latest[0] = (path_state.arrays(), path_state.scalars(),
+                     {"case_digest": digest, "history_rows": rows[0],
+                      "fields": [list(e) for e in fields.entries], "next_field": nxt[0]})
+        if time.perf_counter() - saved_at[0] >= checkpoint_every:
+            write_checkpoint()
     bar = None
     if progress:
         from tqdm import tqdm
@@ -340,6 +373,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     def monitor(sv):
         row = evaluate_history(sv, requests, built.sets)
         hist.append(sv.lpf, row)
+        rows[0] += 1
         if sv.lpf >= nxt[0] - 1e-12:
             fields.write(sv)
             nxt[0] += f_every
@@ -351,11 +385,15 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True) -> dict:
     t0 = time.perf_counter()
     status = "completed"
     try:
-        res = solver.run(monitor)
+        res = solver.run(monitor, checkpoint=keep, resume=start)
         if not res.converged:
             status = "not converged"
     except KeyboardInterrupt:
         res, status = None, "interrupted"
+        write_checkpoint()  # resumable from the last converged increment
+        hist.close()  # an interrupt may have cut a row short: keep the checkpoint's rows
+        if latest[0] is not None:
+            _truncate_history(out / "history.csv", latest[0][2]["history_rows"])
     finally:
         if bar is not None:
             bar.close()
@@ -462,7 +500,7 @@ def run_analysis(built: BuiltCase, out: Path, progress: bool = True, resume: boo
                  checkpoint_every: float = 30.0) -> dict:
     a = built.case.analysis
     if a == "static":
-        return run_static_case(built, out, progress)
+        return run_static_case(built, out, progress, resume, checkpoint_every)
     if a == "buckle":
         return run_buckle_case(built, out, progress)
     return run_case(built, out, progress, resume, checkpoint_every)

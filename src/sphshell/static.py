@@ -100,6 +100,63 @@ class StaticResult:
     message: str = ""
 
 
+@dataclass
+class PathState:
+    """What the path-following loop carries from one converged increment to the next: the
+    solver's state and the loop's step control, branch and critical-point bookkeeping. Saved
+    after every converged increment (StaticSolver.run's ``checkpoint``), it resumes the run
+    where it stopped (``resume``), with the same increments as an uninterrupted run."""
+    x: np.ndarray
+    d: np.ndarray
+    R: np.ndarray
+    u_total: np.ndarray
+    work: float
+    lpf: float
+    step_count: int
+    attempt: int  # loop passes so far (increments, retries and cut-backs)
+    ds: float
+    ds0: float
+    prev_du: np.ndarray
+    prev_dl: float
+    eig_prev: float
+    curve: list
+    lpf_hist: list
+    switched: bool
+    just_switched: bool
+    ds_uncut: float
+    result: StaticResult
+
+    def arrays(self) -> dict:
+        return {"x": self.x, "d": self.d, "R": self.R, "u_total": self.u_total,
+                "prev_du": self.prev_du}
+
+    def scalars(self) -> dict:
+        r = self.result
+        return {"work": self.work, "lpf": self.lpf, "step_count": self.step_count,
+                "attempt": self.attempt, "ds": self.ds, "ds0": self.ds0,
+                "prev_dl": self.prev_dl, "eig_prev": self.eig_prev,
+                "curve": [list(c) for c in self.curve], "lpf_hist": self.lpf_hist,
+                "switched": self.switched, "just_switched": self.just_switched,
+                "ds_uncut": self.ds_uncut,
+                "result": {"lpf": r.lpf, "iterations": r.iterations,
+                           "lowest_eigenvalue": r.lowest_eigenvalue,
+                           "critical_points": [vars(c) for c in r.critical_points]}}
+
+    @classmethod
+    def from_saved(cls, arrays: dict, scalars: dict) -> "PathState":
+        r = scalars["result"]
+        result = StaticResult(list(r["lpf"]), list(r["iterations"]),
+                              list(r["lowest_eigenvalue"]),
+                              [CriticalPoint(**c) for c in r["critical_points"]])
+        return cls(np.array(arrays["x"]), np.array(arrays["d"]), np.array(arrays["R"]),
+                   np.array(arrays["u_total"]), float(scalars["work"]), float(scalars["lpf"]),
+                   int(scalars["step_count"]), int(scalars["attempt"]), float(scalars["ds"]),
+                   float(scalars["ds0"]), np.array(arrays["prev_du"]), float(scalars["prev_dl"]),
+                   float(scalars["eig_prev"]), [tuple(c) for c in scalars["curve"]],
+                   list(scalars["lpf_hist"]), bool(scalars["switched"]),
+                   bool(scalars["just_switched"]), float(scalars["ds_uncut"]), result)
+
+
 MIN_TURN_COSINE = 0.5  # arc length: a converged increment more than 60 degrees off the predictor
 LIMIT_MODE_COSINE = 0.5  # a critical mode within 60 degrees of K^-1 q: a limit point
 # is rejected (the step is cut)
@@ -461,26 +518,46 @@ class StaticSolver:
         return float(np.sum(w * du_free ** 2)) + dlpf * dlpf * self.prescribed_norm2
 
     # ------------------------------------------------------------------ path following
-    def run(self, monitor=None) -> StaticResult:
+    def run(self, monitor=None, checkpoint=None, resume: PathState | None = None
+            ) -> StaticResult:
+        """Follow the path to lpf_max. ``monitor(solver)`` sees every converged state;
+        ``checkpoint(PathState)`` receives the loop's state after every converged increment;
+        ``resume`` continues from such a state (the monitor is not called for it again)."""
         s = self.settings
-        res = StaticResult()
-        if monitor is not None:
-            monitor(self)
-        # first arc length from the first load increment along the initial tangent
-        lu = self._factor()
-        q = self._load_vector()
-        du_t = lu.solve(q)
-        ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
-        ds = self._ds0 = ds0
-        prev = (s.initial_increment * du_t, s.initial_increment)
-        eig_prev, _ = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
         response = s.response if s.response is not None else (lambda sv: sv.lpf)
-        curve = [(0.0, float(response(self)))]  # (arc length, response) of the smooth stretch
-        lpf_hist = [0.0]
-        switched = just_switched = False
         closing_in = 0  # step cuts towards the current zero crossing of the lowest eigenvalue
-        ds_uncut = ds
-        for inc in range(1, s.max_increments + 1):
+        if resume is None:
+            res = StaticResult()
+            if monitor is not None:
+                monitor(self)
+            # first arc length from the first load increment along the initial tangent
+            lu = self._factor()
+            q = self._load_vector()
+            du_t = lu.solve(q)
+            ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
+            ds = self._ds0 = ds0
+            prev = (s.initial_increment * du_t, s.initial_increment)
+            eig_prev, _ = (self.lowest_eigenvalue() if s.detect_bifurcation
+                           else (float("nan"), None))
+            curve = [(0.0, float(response(self)))]  # (arc length, response), smooth stretch
+            lpf_hist = [0.0]
+            switched = just_switched = False
+            ds_uncut = ds
+            first = 1
+        else:
+            st = self.state
+            st.x, st.d, st.R = resume.x.copy(), resume.d.copy(), resume.R.copy()
+            self.lpf, self.u_total, self._work = resume.lpf, resume.u_total.copy(), resume.work
+            self.step_count = resume.step_count
+            self._refresh()
+            res, ds, ds0 = resume.result, resume.ds, resume.ds0
+            self._ds0 = ds0
+            prev = (resume.prev_du.copy(), resume.prev_dl)
+            eig_prev, curve, lpf_hist = resume.eig_prev, list(resume.curve), list(resume.lpf_hist)
+            switched, just_switched = resume.switched, resume.just_switched
+            ds_uncut = resume.ds_uncut
+            first = resume.attempt + 1
+        for inc in range(first, s.max_increments + 1):
             snap = self.snapshot()
             ok, iters, step = self._increment(ds, prev)
             if not ok and s.newton == "modified":
@@ -556,6 +633,13 @@ class StaticSolver:
             target = s.target_iterations * (3 if s.newton == "modified" else 1)
             ds = min(ds * math.sqrt(target / max(iters, 1)), s.max_arc_factor * ds0)
             ds = max(min(ds, response_step(curve, s.response_tolerance, ds)), min(ds, ds0 / 8.0))
+            if checkpoint is not None:
+                st = self.state
+                checkpoint(PathState(st.x.copy(), st.d.copy(), st.R.copy(), self.u_total.copy(),
+                                     self._work, self.lpf, self.step_count, inc, ds, ds0,
+                                     np.array(prev[0], copy=True), float(prev[1]), eig_prev,
+                                     list(curve), list(lpf_hist), switched, just_switched,
+                                     ds_uncut, res))
         return res
 
     def _switch_branch(self, mode, ds):
