@@ -147,6 +147,8 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     book = {"case_digest": digest, "history_rows": 0, "fields": [], "next_field": 0.0}
     if resume:
         data, book = load_checkpoint(out, digest)
+        if book.get("analysis") == "static":
+            raise CheckpointError(f"{out}: the checkpoint is a static run's")
         restore(solver, data)
         solver.step_changes = list(book.get("time_step_changes", []))
         _truncate_history(out / "history.csv", book["history_rows"])
