@@ -323,10 +323,13 @@ def test_modified_newton_rejects_a_stale_step_that_raises_the_residual():
         assert ok and iterations <= 12  # measured 8
 
 
-def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch):
-    """Ctrl-C in the middle of the arch's arc-length path (past its limit point) leaves a
-    checkpoint of the last converged increment; --resume continues from it and reproduces the
-    uninterrupted run's history and limit load."""
+@pytest.mark.parametrize("where", ["increment", "output"])
+def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch, where):
+    """Ctrl-C in the middle of the arch's arc-length path (past its limit point), in an
+    increment or while its converged state is being written out, leaves a checkpoint of the
+    last converged increment; --resume continues from it and reproduces the uninterrupted run's
+    history and limit load."""
+    import sphshell.runner as runner
     import sphshell.static as static
     from sphshell.runner import run_analysis
     case = ROOT / "examples" / "semicircular_arch_static.toml"
@@ -334,20 +337,22 @@ def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch):
     whole = run_analysis(built, tmp_path / "whole", progress=False)
     ref = np.genfromtxt(tmp_path / "whole" / "history.csv", delimiter=",", skip_header=1)
 
-    real, calls = static.StaticSolver._increment, {"n": 0}
+    owner, name = ((static.StaticSolver, "_increment") if where == "increment"
+                   else (runner, "evaluate_history"))
+    real, calls = getattr(owner, name), {"n": 0}
 
-    def interrupted(self, *args, **kw):
+    def interrupted(*args, **kw):
         calls["n"] += 1
-        if calls["n"] == 16:  # lambda about 0.5, past the limit point
+        if calls["n"] == 16:  # lambda about 0.4, past the limit point
             raise KeyboardInterrupt
-        return real(self, *args, **kw)
+        return real(*args, **kw)
 
-    monkeypatch.setattr(static.StaticSolver, "_increment", interrupted)
+    monkeypatch.setattr(owner, name, interrupted)
     first = run_analysis(built, tmp_path / "cut", progress=False, checkpoint_every=0.0)
     assert first["status"] == "interrupted" and (tmp_path / "cut" / "checkpoint.npz").exists()
     cut = np.genfromtxt(tmp_path / "cut" / "history.csv", delimiter=",", skip_header=1)
     assert 5 < len(cut) < len(ref)
-    monkeypatch.setattr(static.StaticSolver, "_increment", real)
+    monkeypatch.setattr(owner, name, real)
     resumed = run_analysis(built, tmp_path / "cut", progress=False, resume=True)
     assert resumed["status"] == "completed"
     again = np.genfromtxt(tmp_path / "cut" / "history.csv", delimiter=",", skip_header=1)
@@ -355,3 +360,5 @@ def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch):
     assert np.allclose(again, ref, rtol=1e-9, atol=1e-9)
     assert resumed["limit_load"]["value"] == pytest.approx(whole["limit_load"]["value"],
                                                           rel=1e-9)
+    assert resumed["increments"] == whole["increments"]
+    assert resumed["iterations"] == whole["iterations"]

@@ -131,6 +131,7 @@ class PathState:
                 "prev_du": self.prev_du}
 
     def scalars(self) -> dict:
+        """JSON-able copies (the loop goes on appending to its result's lists)."""
         r = self.result
         return {"work": self.work, "lpf": self.lpf, "step_count": self.step_count,
                 "attempt": self.attempt, "ds": self.ds, "ds0": self.ds0,
@@ -138,9 +139,9 @@ class PathState:
                 "curve": [list(c) for c in self.curve], "lpf_hist": self.lpf_hist,
                 "switched": self.switched, "just_switched": self.just_switched,
                 "ds_uncut": self.ds_uncut,
-                "result": {"lpf": r.lpf, "iterations": r.iterations,
-                           "lowest_eigenvalue": r.lowest_eigenvalue,
-                           "critical_points": [vars(c) for c in r.critical_points]}}
+                "result": {"lpf": list(r.lpf), "iterations": list(r.iterations),
+                           "lowest_eigenvalue": list(r.lowest_eigenvalue),
+                           "critical_points": [dict(vars(c)) for c in r.critical_points]}}
 
     @classmethod
     def from_saved(cls, arrays: dict, scalars: dict) -> "PathState":
