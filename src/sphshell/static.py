@@ -476,11 +476,7 @@ class StaticSolver:
     def _factor(self):
         """LU factors of K_FF of the current state (computed once per state)."""
         if self._lu is None:
-            if self._blocks.ff_ordered is not None:
-                self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K),
-                                          self._blocks.order)
-            else:
-                self._lu = factorize(self._Kff())
+            self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K), self._blocks.order)
         return self._lu
 
     def _load_vector(self):
@@ -504,11 +500,7 @@ class StaticSolver:
             return float("nan"), None  # singular tangent: no eigenvalue estimate
         k = min(3, n - 2)
         try:
-            if isinstance(lu, OrderedFactors):
-                vals, vecs = lu.eigenpairs_nearest_zero(k)
-            else:
-                OPinv = spla.LinearOperator((n, n), matvec=lu.solve, dtype=float)
-                vals, vecs = spla.eigsh(self._Kff(), k=k, sigma=0.0, which="LM", OPinv=OPinv)
+            vals, vecs = lu.eigenpairs_nearest_zero(k)
         except (RuntimeError, spla.ArpackNoConvergence):
             return float("nan"), None
         i = int(np.argmin(vals))
@@ -546,11 +538,9 @@ class StaticSolver:
             ds_uncut = ds
             first = 1
         else:
-            st = self.state
-            st.x, st.d, st.R = resume.x.copy(), resume.d.copy(), resume.R.copy()
-            self.lpf, self.u_total, self._work = resume.lpf, resume.u_total.copy(), resume.work
+            self.restore((resume.x, resume.d, resume.R, resume.lpf, resume.u_total, resume.work,
+                          None))
             self.step_count = resume.step_count
-            self._refresh()
             res, ds, ds0 = resume.result, resume.ds, resume.ds0
             self._ds0 = ds0
             prev = (resume.prev_du.copy(), resume.prev_dl)
