@@ -8,6 +8,7 @@ computed so far, with ``"status": "interrupted"`` in summary.json.
 from __future__ import annotations
 
 import math
+import sys
 import time
 from pathlib import Path
 
@@ -18,7 +19,8 @@ from .build import BuiltCase
 from .case import HistorySpec
 from .checkpoint import (CheckpointError, case_digest, load_checkpoint, restore, save_checkpoint,
                          save_static_checkpoint)
-from .explicit import DivergenceError, ExplicitSolver
+from .explicit import DivergenceError, ExplicitSolver, default_threads
+from .jit import explicit_kernels_cold, precompile_explicit
 from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns,
                       history_extremes, limit_load, make_plots, preload_postprocessing,
                       read_history, write_json_atomic,
@@ -138,6 +140,12 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     case = built.case
     case_text = built.file.read_text(encoding="utf-8")
     digest = case_digest(case_text)
+    threads = built.settings.threads or default_threads(built.model.n)
+    if explicit_kernels_cold(threads):  # first run after an install or upgrade
+        if progress:
+            print("compiling the solver's kernels (first run only; cached afterwards) ...",
+                  file=sys.stderr, flush=True)
+        precompile_explicit(threads)
     solver = ExplicitSolver(built.model, built.conditions, built.settings)
     preload_postprocessing()  # after the solver's set-up (its eigsh holds the GIL)
     requests = history_requests(case)

@@ -1,0 +1,175 @@
+"""Compilation of the explicit solver's kernels ahead of a run, on two cores.
+
+Numba compiles a function on its first call and keeps the machine code in an on-disk cache
+(``cache=True``), so only the first run after an install or an upgrade compiles. That run
+compiles the internal-force pass (about 5 s) and the step loop with its parts (about 7 s) one
+after the other: numba holds a global lock while it compiles, so threads cannot share the work.
+:func:`precompile_explicit` splits it between two processes when the cache is cold:
+
+1. a helper process compiles the internal-force pass of the requested variant (serial or
+   parallel, :mod:`sphshell.kernels`) on a tiny model and writes it to the cache;
+2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
+   energy pass, configuration update, normal filter) by calling them on the same tiny model
+   with the argument types the step loop passes;
+3. once the helper is done, the step loop itself is compiled; its force pass is then loaded
+   from the cache instead of being compiled a second time.
+
+The results do not depend on any of this (the same functions are compiled, only where and
+when). If the helper fails or is slow, this process compiles what is missing itself. With a
+warm cache (the usual case) nothing is started.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numba
+import numpy as np
+
+from . import kernels
+from .boundary import Force, PrescribedDisplacement, Support, compile_boundary, ramp
+from .explicit import ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace
+from .geometry import rectangular_plate
+from .material import ElasticMaterial, membrane_stiffness
+from .model import model_from_geometry
+
+HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
+
+
+def cache_is_cold(dispatcher) -> bool:
+    """True if numba's on-disk cache holds no usable compiled version of the dispatcher (none
+    yet, stale after an edit, or from another numba version). Reads numba's cache index; if
+    that is not possible (numba internals changed), False: compile in-process as usual."""
+    try:
+        return not dispatcher._cache._cache_file._load_index()
+    except Exception:  # noqa: BLE001 - any failure means "do not start a helper"
+        return False
+
+
+def _variant(threads: int) -> int:
+    """Index of the member of a (parallel, serial) kernel pair that ``threads`` runs."""
+    return 1 if threads == 1 else 0
+
+
+def _tiny_problem():
+    """A 5 x 3 plate with a support, a prescribed displacement and a load: arrays of the same
+    types as any explicit run's (the kernels are compiled for types, not sizes)."""
+    g = rectangular_plate(4.0, 2.0, 5, 3)
+    model = model_from_geometry(g, 0.1, ElasticMaterial(E=1000.0, nu=0.3, rho=1e-6),
+                                source="compilation model")
+    conditions = [Support(g.sets["x0"], ("clamped",)),
+                  PrescribedDisplacement(g.sets["x1"], {"ux": -0.01}, ramp(1.0)),
+                  Force(g.sets["x1"], (0.0, 0.0, 1e-3), ramp(1.0))]
+    return model, conditions
+
+
+def _force_arguments(mech: Mechanics, state: State, ws: Workspace) -> tuple:
+    """The arguments of :func:`sphshell.kernels.internal_forces`, as the solver passes them."""
+    m = mech.model
+    return (state.x, state.v, state.d, m.positions, m.normals, *mech.force_args(),
+            *ws.as_tuple()[:12])
+
+
+def compile_forces(args: tuple, threads: int) -> None:
+    """Compile (or load) the internal-force pass for ``threads`` by calling it on ``args``;
+    also the material functions that the solver's Python set-up calls."""
+    numba.set_num_threads(threads)
+    kernels._internal_forces[_variant(threads)](*args)
+    membrane_stiffness(1.0, 0.3, 1.0)  # hourglass pair stiffness, explicit.py
+    membrane_stiffness(1.0, 0.3, np.ones(2))  # membrane strains of the outputs
+
+
+def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
+                       threads: int) -> None:
+    """Compile the functions the step loop calls, other than the force pass, with the argument
+    types of its calls (:func:`sphshell.kernels._advance_py`)."""
+    numba.set_num_threads(threads)
+    k = _variant(threads)
+    m, b, st = mech.model, boundary, state
+    dt, damping, alpha = 1e-6, 0.0, 0.01
+    rot_free = np.empty(m.n, np.bool_)
+    rot_free[:] = b.rot_mode == 0
+    kernels._integrate_velocities[k](dt, mech.mass, mech.inertia, damping, ws.f_cons,
+                                     ws.f_visc, ws.tau, st.d, st.v, st.omega, ws.v_new,
+                                     ws.omega_new)
+    kernels._constrain(dt, dt, m.positions, st.x, st.R, st.d, mech.mass, mech.inertia,
+                       b.trans_mode, b.pt_p, b.pt_c, b.pt_val, b.pt_amp, b.rot_mode, b.rot_p,
+                       b.rot_axes, b.rot_naxes, b.rot_material, b.pr_p, b.pr_vec, b.pr_amp,
+                       b.amp_kind, b.amp_ptr, b.amp_t, b.amp_v, ws.v_new, ws.omega_new,
+                       ws.reaction_force, ws.reaction_moment, np.empty((4, 3)),
+                       np.empty((3, 3)))
+    (kernels._energy_parallel, kernels._energy_serial)[k](
+        damping, mech.mass, mech.inertia, ws.reaction_force, ws.reaction_moment, ws.f_visc,
+        st.v, ws.v_new, st.omega, ws.omega_new)
+    kernels._update_configuration[k](dt, m.normals, st.x, st.v, st.omega, st.R, st.d)
+    nb = m.neighbours
+    kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
+                              m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
+
+
+def _start_helper(args: tuple, threads: int):
+    """Start the helper process that compiles the force pass; (process, argument file)."""
+    fd, path = tempfile.mkstemp(prefix="sphshell-jit-", suffix=".pkl")
+    with os.fdopen(fd, "wb") as fh:
+        pickle.dump(args, fh, protocol=pickle.HIGHEST_PROTOCOL)
+    env = dict(os.environ)
+    src = str(Path(__file__).resolve().parents[1])  # import this very package in the helper
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
+    proc = subprocess.Popen([sys.executable, "-m", "sphshell.jit", str(threads), path],
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    return proc, path
+
+
+def explicit_kernels_cold(threads: int) -> bool:
+    """True if neither the force pass nor the step loop for ``threads`` is in the cache."""
+    k = _variant(int(threads))
+    return cache_is_cold(kernels._internal_forces[k]) and cache_is_cold(kernels._advance[k])
+
+
+def precompile_explicit(threads: int) -> bool:
+    """Compile the explicit solver's kernels for ``threads`` on two processes if the cache is
+    cold (module doc); True if it did, False if the cache was warm (nothing done)."""
+    threads = int(threads)
+    if not explicit_kernels_cold(threads):
+        return False
+    model, conditions = _tiny_problem()
+    boundary = compile_boundary(model, conditions)
+    mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
+    state = State.reference(model)
+    ws = Workspace.allocate(model.n, outputs=False)
+    proc = path = None
+    try:
+        proc, path = _start_helper(_force_arguments(mech, state, ws), threads)
+    except OSError:
+        pass  # no helper: everything compiles here
+    compile_step_parts(mech, boundary, state, ws, threads)
+    if proc is not None:
+        try:
+            proc.communicate(timeout=HELPER_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+        finally:
+            Path(path).unlink(missing_ok=True)
+    # the step loop: its force pass now comes from the cache (or is compiled here)
+    solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1.0, threads=threads),
+                            global_estimate=False)
+    solver.step(1)
+    return True
+
+
+def _helper_main(argv) -> int:
+    threads, path = int(argv[0]), argv[1]
+    with open(path, "rb") as fh:
+        args = pickle.load(fh)
+    compile_forces(args, threads)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_helper_main(sys.argv[1:]))

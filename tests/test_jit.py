@@ -1,0 +1,72 @@
+"""Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
+process compiles the force pass, this one the parts of the step loop, and the step loop then
+loads the force pass from the cache; every kernel ends with one compiled signature (the
+warm-up calls use the step loop's argument types), and a warm cache starts nothing."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+CHILD = textwrap.dedent("""
+    import json, sys
+    from numba.core import event
+    compiled = []
+    class Listener(event.Listener):
+        def on_start(self, ev):
+            pass
+        def on_end(self, ev):
+            compiled.append(ev.data["dispatcher"].py_func.__name__)
+    event.register("numba:compile", Listener())
+    from sphshell import jit, kernels
+    threads = int(sys.argv[1])
+    k = jit._variant(threads)
+    cold_before = jit.explicit_kernels_cold(threads)
+    did = jit.precompile_explicit(threads)
+    parts = [kernels._advance[k], kernels._internal_forces[k], kernels._constrain,
+             kernels._integrate_velocities[k], kernels._update_configuration[k],
+             kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k]]
+    print(json.dumps({"cold_before": cold_before, "did": did,
+                      "cold_after": jit.explicit_kernels_cold(threads),
+                      "compiled": compiled,
+                      "signatures": {d.py_func.__name__: len(d.signatures) for d in parts}}))
+""")
+
+
+def run_child(cache, threads=1):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    out = subprocess.run([sys.executable, "-c", CHILD, str(threads)], capture_output=True,
+                         text=True, env=env, timeout=600)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.fixture(scope="module")
+def cold_then_warm(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("numba_cache")
+    return run_child(cache), run_child(cache)
+
+
+def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
+    cold, _ = cold_then_warm
+    assert cold["cold_before"] and cold["did"] and not cold["cold_after"]
+    # the force pass was compiled by the helper process and loaded here from the cache
+    assert "_internal_forces_py_serial" not in cold["compiled"]
+    assert "_strains_loop_serial" not in cold["compiled"]
+    assert "_advance_py_serial" in cold["compiled"]
+    assert "_constrain" in cold["compiled"]
+
+
+def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):
+    cold, _ = cold_then_warm
+    # one signature each: the step loop reused what the warm-up calls compiled
+    assert set(cold["signatures"].values()) == {1}, cold["signatures"]
+
+
+def test_warm_cache_starts_nothing(cold_then_warm):
+    _, warm = cold_then_warm
+    assert not warm["cold_before"] and not warm["did"]
+    assert warm["compiled"] == []
