@@ -35,8 +35,10 @@ warm-up, such as compiling a kernel whose cache is missing, does not count) and 
 resident set size, then builds the plate (geometry, model, solver) and runs a few steps on each
 thread count; the peak resident set size (VmHWM; getrusage where it cannot be reset) minus the
 noted one, divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000
-bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. Sizes whose estimated need
-exceeds the available memory are skipped.
+bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. The set-up is a run's: with the
+global time-step estimate (the timed solvers skip it, as it does not change the step's cost),
+whose force products allocate while the model and the workspace are held. Sizes whose
+estimated need exceeds the available memory are skipped.
 
 The JSON keys ``ns_per_pair_1thread``, ``ns_per_pair_all_threads``, ``speedup_2threads``,
 ``speedup_all_threads`` and ``peak_bytes_per_particle`` refer to the flat plate of N = 25 000
@@ -102,7 +104,8 @@ def geometry(n: int, shape: str):
     raise ValueError(f"unknown shape {shape!r}, expected one of {SHAPES}")
 
 
-def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
+def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = False
+          ) -> ExplicitSolver:
     nx, ny = GRIDS[n]
     g, clamped, loaded, direction, n_first = geometry(n, shape)
     model = model_from_geometry(g, THICKNESS, STEEL, source=f"{shape} {nx}x{ny}")
@@ -110,7 +113,7 @@ def build(n: int, threads: int, shape: str = "plate") -> ExplicitSolver:
     conditions = [Support(clamped, ("clamped",)),
                   Force(loaded, tuple(load * direction), ramp(1e-4), distributed=True)]
     settings = ExplicitSettings(duration=1.0, threads=threads)
-    solver = ExplicitSolver(model, conditions, settings, global_estimate=False)
+    solver = ExplicitSolver(model, conditions, settings, global_estimate=global_estimate)
     # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
@@ -186,7 +189,9 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     del warm
     reset_peak_resident()
     base = resident_bytes()
-    solver = build(n, thread_counts[0], shape)
+    # as a run sets up: with the global time-step estimate (its products allocate while the
+    # model and the workspace are held); on all threads, which does not change the arrays
+    solver = build(n, thread_counts[-1], shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(solver, k, 3)
     peak = peak_resident_bytes()

@@ -191,3 +191,26 @@ def test_a_shortened_time_step_survives_a_checkpoint(tmp_path, plate_model):
     restore(resumed, data)
     assert resumed.dt == sol.dt and resumed.nsteps == sol.nsteps
     assert resumed.step_count == 10
+
+
+def test_time_loop_keeps_no_output_arrays_and_forms_them_on_demand(panel_model):
+    """The explicit workspace has no rows of resultants, strains or grad d (memory); the
+    resultants formed on demand and the membrane strains of the divergence check are those
+    of a full internal-force evaluation of the same state, which they leave unchanged."""
+    sol = ExplicitSolver(panel_model, [], ExplicitSettings(duration=1e-4))
+    rng = np.random.default_rng(7)
+    sol.state.v[:] = 1e3 * rng.standard_normal(sol.state.v.shape)
+    sol.step(50)  # a deformed state
+    ws = sol.ws
+    assert ws.resultants.shape[0] == ws.strains.shape[0] == ws.grad_d.shape[0] == 0
+    forces_before = [a.copy() for a in ws.as_tuple()]
+    full = internal_forces(sol.mech, sol.state.x, sol.state.d, sol.state.v)
+    res = sol.resultants()
+    assert np.array_equal(res, full.resultants)
+    assert np.abs(res[:, :3]).max() > 0 and np.abs(res[:, 3:6]).max() > 0
+    for before, after in zip(forces_before, ws.as_tuple()):
+        assert np.array_equal(before, after)  # the workspace is untouched
+    from sphshell.explicit import membrane_strains
+    eps = membrane_strains(ws.grad_x, panel_model)
+    assert np.allclose(eps, full.strains[:, :3], rtol=1e-10,
+                       atol=1e-12 * np.abs(full.strains[:, :3]).max())

@@ -117,9 +117,11 @@ class State:
 class Workspace:
     """Force and scratch arrays of the compiled loop; after each step they describe the state.
 
-    grad_d and strains are outputs only (the tangent reads them): the explicit solver's
-    workspace has them empty (no rows, allocate(n, outputs=False)) and the compiled passes then
-    skip them; :func:`membrane_strains` recovers the membrane strains from the resultants.
+    grad_d, strains and resultants are outputs only (the tangent and the outputs read them):
+    the explicit solver's workspace has them empty (no rows, allocate(n, outputs=False)) and the
+    compiled passes then skip them (88 bytes per particle less in the time loop);
+    :meth:`ExplicitSolver.resultants` forms the resultants of the current state on demand and
+    :func:`membrane_strains` the membrane strains from grad x.
     """
 
     grad_x: np.ndarray  # (n, 3, 2) grad x (pass 1, read by pass 2)
@@ -127,7 +129,7 @@ class Workspace:
     P: np.ndarray  # (n, 3, 2) dPi/d(grad x) (passes 1-2, read by pass 3)
     Q: np.ndarray  # (n, 3, 2) dPi/d(grad d)
     S: np.ndarray  # (n, 3) dPi/dd (own part)
-    resultants: np.ndarray  # (n, 8) N11 N22 N12 M11 M22 M12 T1 T2 (local frame)
+    resultants: np.ndarray  # (n, 8) N11 N22 N12 M11 M22 M12 T1 T2 (local frame), or (0, 8)
     strains: np.ndarray  # (n, 8) eps11 eps22 eps12 kap11 kap22 kap12 gam1 gam2 (local), or (0, 8)
     energy: np.ndarray  # (n,) strain energy per particle
     f_visc: np.ndarray  # (n, 3) viscous force
@@ -143,10 +145,11 @@ class Workspace:
 
     @classmethod
     def allocate(cls, n: int, outputs: bool = True) -> "Workspace":
-        """Zeroed arrays for n particles; outputs=False leaves grad_d and strains empty."""
+        """Zeroed arrays for n particles; outputs=False leaves grad_d, strains and resultants
+        empty."""
         z = np.zeros
         m = n if outputs else 0
-        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((n, 8)),
+        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((m, 8)),
                    z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
                    z(n), z((n, 3)), z((n, 3)), z(6))
 
@@ -157,14 +160,13 @@ class Workspace:
                 self.reaction_force, self.reaction_moment, self.acc)
 
 
-def membrane_strains(resultants: np.ndarray, model: Model) -> np.ndarray:
-    """(n, 3) local membrane strains eps11 eps22 eps12 from the membrane resultants (Eq. 19
-    inverted: N = C_m [(1 - nu) eps + nu tr(eps) I]), for workspaces without strains."""
-    nu = model.material.nu
-    Cm = membrane_stiffness(model.material.E, nu, model.thickness)
-    N11, N22, N12 = resultants[:, 0], resultants[:, 1], resultants[:, 2]
-    c = Cm * (1.0 - nu * nu)
-    return np.stack([(N11 - nu * N22) / c, (N22 - nu * N11) / c, N12 / (Cm * (1.0 - nu))], axis=1)
+def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
+    """(n, 3) local membrane strains eps11 eps22 eps12 from grad x, for workspaces without
+    strains: Eq. (17) E_ab = 1/2 (a_a . a_b - A_a . A_b), then Eq. (18) K^T E K."""
+    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - model.metric_ref)
+    K = model.to_local
+    loc = np.einsum("nai,nab,nbj->nij", K, E, K)
+    return np.stack([loc[:, 0, 0], loc[:, 1, 1], loc[:, 0, 1]], axis=1)
 
 
 def release_freed_memory() -> None:
@@ -353,43 +355,29 @@ def power_iterations(matvec, z, iterations: int):
     return lam, z / np.linalg.norm(z)
 
 
-def _generalised_scaling(mech: Mechanics):
-    """1/sqrt of the lumped mass of each of the 5 generalised coordinates, shape (n, 5)."""
-    w = np.empty((mech.model.n, 5))
-    w[:, :3] = (1.0 / np.sqrt(mech.mass))[:, None]
-    w[:, 3:] = (1.0 / np.sqrt(mech.inertia))[:, None]
-    return w
-
-
 def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=None):
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
-    ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`)."""
-    from .tangent import generalized_forces_of, rotation_vectors
-
-    w = _generalised_scaling(mech)
-    q = np.asarray(z, float).reshape(-1, 5) * w
-    eps = min(1e-6 * float(np.max(mech.model.spacing)) / max(float(np.max(np.abs(q[:, :3]))),
-                                                           1e-300),
-              1e-6 / max(float(np.max(np.abs(q[:, 3:]))), 1e-300))
-    theta = rotation_vectors(q, axes)
-    out = np.zeros((len(q), 5))
+    ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`). Compiled perturbation and
+    accumulation (:func:`sphshell.kernels.perturbed_configuration`): besides the result, two
+    (n, 3) configurations and the M^-1/2 factors are all it allocates (it runs while the
+    solver's arrays are allocated, so its temporaries add to a run's peak memory)."""
+    m = mech.model
+    zq = np.ascontiguousarray(z, dtype=float).reshape(-1, 5)
+    w_t = 1.0 / np.sqrt(mech.mass)
+    w_r = 1.0 / np.sqrt(mech.inertia)
+    qt = float(np.max(np.abs(zq[:, :3]).max(axis=1) * w_t))  # largest translation, rotation
+    qr = float(np.max(np.abs(zq[:, 3:]).max(axis=1) * w_r))
+    eps = min(1e-6 * float(np.max(m.spacing)) / max(qt, 1e-300), 1e-6 / max(qr, 1e-300))
+    out = np.zeros((m.n, 5))
+    xp, dp = np.empty((m.n, 3)), np.empty((m.n, 3))
     for sgn in (1.0, -1.0):
-        internal_forces(mech, x + sgn * eps * q[:, :3], _rotated_directors(d, sgn * eps * theta),
-                        ws=ws, threads=threads)
-        out -= sgn * generalized_forces_of(ws, axes).reshape(-1, 5)  # -dPi/dq
-    out *= w / (2.0 * eps)
+        kernels.perturbed_configuration(x, d, zq, w_t, w_r, axes, sgn * eps, xp, dp)
+        internal_forces(mech, xp, dp, ws=ws, threads=threads)
+        kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, -sgn, out)  # -dPi/dq
+    out[:, :3] *= (w_t / (2.0 * eps))[:, None]
+    out[:, 3:] *= (w_r / (2.0 * eps))[:, None]
     return out.ravel()
-
-
-def _rotated_directors(d, theta):
-    """d rotated by the rotation vectors theta (n, 3) (Rodrigues on vectors, no matrices)."""
-    th = np.sqrt(np.einsum("ij,ij->i", theta, theta))[:, None]
-    small = th < 1e-12
-    k = np.where(small, 0.0, theta / np.where(small, 1.0, th))
-    kxd = np.cross(k, d)
-    return (d * np.cos(th) + kxd * np.sin(th)
-            + k * (np.einsum("ij,ij->i", k, d)[:, None] * (1.0 - np.cos(th))))
 
 
 def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None,
@@ -419,11 +407,14 @@ def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
     w = (1.0 / np.sqrt(mech.mass))[:, None]
     v = np.asarray(z3, float).reshape(-1, 3) * w
     s = 1e-6 * mech.sound_speed / max(float(np.max(np.abs(v))), 1e-300)
-    f = []
-    for sgn in (1.0, -1.0):
-        internal_forces(mech, m.positions, m.normals, sgn * s * v, ws=ws, threads=threads)
-        f.append(ws.f_visc.copy())
-    return (-(f[0] - f[1]) / s * w).ravel()
+    v *= s
+    internal_forces(mech, m.positions, m.normals, v, ws=ws, threads=threads)
+    out = ws.f_visc.copy()
+    v *= -1.0
+    internal_forces(mech, m.positions, m.normals, v, ws=ws, threads=threads)
+    out -= ws.f_visc
+    out *= w / -s
+    return out.ravel()
 
 
 def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0, *,
@@ -651,6 +642,21 @@ class ExplicitSolver:
         """Sum of the support reaction forces on a particle set."""
         return self.ws.reaction_force[np.asarray(particles)].sum(axis=0)
 
+    def resultants(self) -> np.ndarray:
+        """(n, 8) stress resultants N11 N22 N12 M11 M22 M12 T1 T2 (local frames) of the current
+        state, formed on demand (the time loop does not keep them) by pass 1 of the internal
+        forces with no force outputs (the workspace is left as it is)."""
+        m, st = self.model, self.state
+        mat, nb = m.material, m.neighbours
+        res = np.empty((m.n, 8))
+        none2, none1 = np.empty((0, 3, 2)), np.empty((0, 3))
+        numba.set_num_threads(self.threads)
+        kernels.strains_and_resultants(
+            st.x, st.d, nb.ptr, nb.idx, m.grad_weights, m.to_local, m.metric_ref,
+            m.curvature_ref, m.shear_ref, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
+            none2, none2, none2, none2, none1, res, np.empty((0, 8)), np.empty(0))
+        return res
+
     def refresh_forces(self):
         """Recompute the forces of the current state (after a restore)."""
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
@@ -698,7 +704,7 @@ class ExplicitSolver:
             if bad.any():
                 return DivergenceError(self.step_count, st.t, int(np.argmax(bad)),
                                        f"non-finite {name}", cause, remedy)
-        eps = ws.strains[:, :3] if len(ws.strains) else membrane_strains(ws.resultants, self.model)
+        eps = ws.strains[:, :3] if len(ws.strains) else membrane_strains(ws.grad_x, self.model)
         strain = np.abs(eps).max(axis=1)
         if strain.max() > strain_limit:
             p = int(np.argmax(strain))

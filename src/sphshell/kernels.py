@@ -57,7 +57,8 @@ stay stored: forming them in the normal filter too (a square root and a division
 made the step about 15 % slower. Per particle, the hourglass pass leaves its force in f_cons,
 which the gather pass completes (no separate pair-force array); the filtered directors use
 v_new (free once copied to v); the loads are added to v_new load by load (no (n, 3) load
-array); grad_d and the strains are written only when the caller passes arrays with rows.
+array); grad_d, the strains and the resultants are written only when the caller passes arrays
+with rows.
 """
 
 import math
@@ -132,6 +133,8 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
     n = x.shape[0]
     keep_grad_d = grad_d.shape[0] == n  # optional outputs: empty arrays skip them
     keep_strain = strain.shape[0] == n
+    keep_res = res.shape[0] == n
+    keep_forces = P.shape[0] == n  # no rows: resultants (or strains) of a state only
     for a in prange(n):
         xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
@@ -159,12 +162,13 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
             d2x += dd0 * g1
             d2y += dd1 * g1
             d2z += dd2 * g1
-        grad_x[a, 0, 0] = a1x
-        grad_x[a, 1, 0] = a1y
-        grad_x[a, 2, 0] = a1z
-        grad_x[a, 0, 1] = a2x
-        grad_x[a, 1, 1] = a2y
-        grad_x[a, 2, 1] = a2z
+        if keep_forces:
+            grad_x[a, 0, 0] = a1x
+            grad_x[a, 1, 0] = a1y
+            grad_x[a, 2, 0] = a1z
+            grad_x[a, 0, 1] = a2x
+            grad_x[a, 1, 1] = a2y
+            grad_x[a, 2, 1] = a2z
         if keep_grad_d:
             grad_d[a, 0, 0] = d1x
             grad_d[a, 1, 0] = d1y
@@ -189,14 +193,15 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         N00, N11, N01 = plane_stress_resultant(membrane_stiffness(E, nu, t), nu, le00, le11, le01)
         M00, M11, M01 = plane_stress_resultant(bending_stiffness(E, nu, t), nu, lk00, lk11, lk01)
         T0, T1 = transverse_shear_resultant(E, nu, t, kshear, lg0, lg1)
-        res[a, 0] = N00
-        res[a, 1] = N11
-        res[a, 2] = N01
-        res[a, 3] = M00
-        res[a, 4] = M11
-        res[a, 5] = M01
-        res[a, 6] = T0
-        res[a, 7] = T1
+        if keep_res:
+            res[a, 0] = N00
+            res[a, 1] = N11
+            res[a, 2] = N01
+            res[a, 3] = M00
+            res[a, 4] = M11
+            res[a, 5] = M01
+            res[a, 6] = T0
+            res[a, 7] = T1
         if keep_strain:
             strain[a, 0] = le00
             strain[a, 1] = le11
@@ -206,6 +211,8 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
             strain[a, 5] = lk01
             strain[a, 6] = lg0
             strain[a, 7] = lg1
+        if not keep_forces:
+            continue
         A = area[a]
         energy[a] = 0.5 * A * (N00 * le00 + N11 * le11 + 2.0 * N01 * le01
                                + M00 * lk00 + M11 * lk11 + 2.0 * M01 * lk01
@@ -240,8 +247,10 @@ def _strains_and_resultants_py(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear
                                E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
 
-    grad_d (n, 3, 2) and strain (n, 8) are outputs only (for the tangent and the user): passed
-    with no rows, they are not written (the explicit time loop does not keep them)."""
+    grad_d (n, 3, 2), strain (n, 8) and res (n, 8) are outputs only (for the tangent and the
+    user): passed with no rows, they are not written (the explicit time loop does not keep
+    them). Passed with P of no rows, grad_x, P, Q, S and energy are not written either: the
+    resultants (and strains) of a state alone, which the explicit field output forms on demand."""
     _strains_pass(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
                   nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
 
@@ -936,3 +945,42 @@ _advance = _variants(_advance_py, internal_forces=_internal_forces,
                      _update_configuration=_update_configuration, _normal_filter=_normal_filter,
                      _energy_pass=(_energy_parallel, _energy_serial))
 advance = _by_threads(_advance, "advance", _advance_py.__doc__)
+
+
+# --------------------------------------------------------------------------------------------
+# products of the linearised model (time-step estimate): no temporaries of the model's size
+# --------------------------------------------------------------------------------------------
+@njit(cache=True, nogil=True)
+def perturbed_configuration(x, d, z, w_t, w_r, axes, step, x_out, d_out):
+    """The configuration q + step M^-1/2 z for a generalised vector z (n, 5) in mass-scaled
+    coordinates: x_out = x + step w_t z_t, d_out = exp(theta) d with the rotation vector
+    theta = step w_r (z_3 e_1 + z_4 e_2) about the axes e (n, 2, 3) (Eq. 25, Rodrigues).
+    w_t, w_r: M^-1/2 of the translations and of the rotations of each particle."""
+    n = x.shape[0]
+    for a in range(n):
+        st = step * w_t[a]
+        for k in range(3):
+            x_out[a, k] = x[a, k] + st * z[a, k]
+        sr = step * w_r[a]
+        t0 = sr * (z[a, 3] * axes[a, 0, 0] + z[a, 4] * axes[a, 1, 0])
+        t1 = sr * (z[a, 3] * axes[a, 0, 1] + z[a, 4] * axes[a, 1, 1])
+        t2 = sr * (z[a, 3] * axes[a, 0, 2] + z[a, 4] * axes[a, 1, 2])
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
+        d0, d1, d2 = d[a, 0], d[a, 1], d[a, 2]
+        d_out[a, 0] = r00 * d0 + r01 * d1 + r02 * d2
+        d_out[a, 1] = r10 * d0 + r11 * d1 + r12 * d2
+        d_out[a, 2] = r20 * d0 + r21 * d1 + r22 * d2
+
+
+@njit(cache=True, nogil=True)
+def add_generalized_forces(f_cons, tau, axes, coef, out):
+    """out (n, 5) += coef (f, tau . e_1, tau . e_2): -dPi/dq of an internal-force evaluation
+    in the generalised coordinates (translations, rotations about the axes e)."""
+    n = f_cons.shape[0]
+    for a in range(n):
+        for k in range(3):
+            out[a, k] += coef * f_cons[a, k]
+        out[a, 3] += coef * (tau[a, 0] * axes[a, 0, 0] + tau[a, 1] * axes[a, 0, 1]
+                             + tau[a, 2] * axes[a, 0, 2])
+        out[a, 4] += coef * (tau[a, 0] * axes[a, 1, 0] + tau[a, 1] * axes[a, 1, 1]
+                             + tau[a, 2] * axes[a, 1, 2])

@@ -116,13 +116,14 @@ class FieldWriter:
     def write(self, solver):
         import meshio
         m, st, ws = self.model, solver.state, solver.ws
-        top, bottom = von_mises_surfaces(ws.resultants, m.thickness)
+        res = ws.resultants if len(ws.resultants) == m.n else solver.resultants()
+        top, bottom = von_mises_surfaces(res, m.thickness)
         cells = [(ct, np.asarray(c)) for ct, c in m.cells] or [
             ("vertex", np.arange(m.n)[:, None])]
         point_data = {
             "displacement": st.x - m.positions, "rotation": rotation_vectors(st.R),
-            "normal": st.d.copy(), "N": ws.resultants[:, 0:3].copy(),
-            "M": ws.resultants[:, 3:6].copy(), "T": ws.resultants[:, 6:8].copy(),
+            "normal": st.d.copy(), "N": res[:, 0:3].copy(),
+            "M": res[:, 3:6].copy(), "T": res[:, 6:8].copy(),
             "von_mises_top": top, "von_mises_bottom": bottom,
             "reaction_force": ws.reaction_force.copy(),
         }
