@@ -392,6 +392,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     del mask
     C = sp.csr_matrix((np.concatenate(vals), (rows, np.concatenate(cols))),
                       shape=(len(used), 2 * npv))
+    del rows, cols, vals, mono, xi  # the assembly lists: 3 x 10 entries per pair (peak memory)
     target = np.zeros(len(used))
     integ = used >= base
     pb, kb = np.divmod(used[integ] - base, 2)
@@ -401,12 +402,13 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     S = (C @ sp.diags(w) @ C.T).tocsc()
     if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
         eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
+        S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
         # S is symmetric positive (semi)definite: minimum degree on S + S^T and diagonal
         # pivots (about 3x less fill than spsolve's COLAMD here: 0.12 s and 0.9 kB per
         # particle instead of 0.41 s and 3.9 kB on a 250 x 100 plate)
-        lu = spla.splu((S + eps * sp.identity(S.shape[0], format="csc")).tocsc(),
-                       permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+        lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
+        del S
         lam = lu.solve(target)
         del lu
     else:
@@ -520,6 +522,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         G, quadratic = _with_quadratic_weights(X, frames, areas, h, nb, G)
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     if integration_correction and cells and _nearly_flat(h, grad_N):
+        del grad_X, grad_N, gsum  # formed again from the corrected weights (peak memory)
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
                                               boundary_vectors(X, Nrm, cells), quadratic)
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
