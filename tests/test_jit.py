@@ -23,6 +23,10 @@ CHILD = textwrap.dedent("""
     event.register("numba:compile", Listener())
     from sphshell import jit, kernels
     threads = int(sys.argv[1])
+    if sys.argv[2] == "no-helper":  # the helper cannot be started: all compiles here
+        def refuse(*args):
+            raise OSError("no helper")
+        jit._start_helper = refuse
     k = jit._variant(threads)
     cold_before = jit.explicit_kernels_cold(threads)
     did = jit.precompile_explicit(threads)
@@ -36,9 +40,10 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def run_child(cache, threads=1):
+def run_child(cache, threads=1, helper=True):
     env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
-    out = subprocess.run([sys.executable, "-c", CHILD, str(threads)], capture_output=True,
+    out = subprocess.run([sys.executable, "-c", CHILD, str(threads),
+                          "helper" if helper else "no-helper"], capture_output=True,
                          text=True, env=env, timeout=600)
     assert out.returncode == 0, out.stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
@@ -70,3 +75,10 @@ def test_warm_cache_starts_nothing(cold_then_warm):
     _, warm = cold_then_warm
     assert not warm["cold_before"] and not warm["did"]
     assert warm["compiled"] == []
+
+
+def test_without_helper_everything_compiles_here(tmp_path):
+    r = run_child(tmp_path / "numba_cache", helper=False)
+    assert r["did"] and not r["cold_after"]
+    assert "_internal_forces_py_serial" in r["compiled"]  # compiled here instead
+    assert set(r["signatures"].values()) == {1}, r["signatures"]
