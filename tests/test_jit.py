@@ -30,9 +30,13 @@ CHILD = textwrap.dedent("""
     k = jit._variant(threads)
     cold_before = jit.explicit_kernels_cold(threads)
     did = jit.precompile_explicit(threads)
+    from sphshell.explicit import ExplicitSettings, ExplicitSolver
+    model, conditions = jit._tiny_problem()
+    ExplicitSolver(model, conditions, ExplicitSettings(duration=1e-3, threads=threads)).step(2)
     parts = [kernels._advance[k], kernels._internal_forces[k], kernels._constrain,
              kernels._integrate_velocities[k], kernels._update_configuration[k],
-             kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k]]
+             kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k],
+             kernels.perturbed_configuration, kernels.add_generalized_forces]
     print(json.dumps({"cold_before": cold_before, "did": did,
                       "cold_after": jit.explicit_kernels_cold(threads),
                       "compiled": compiled,

@@ -17,9 +17,9 @@ from .case import CaseError, case_json_schema, load_case
 from .model import ModelError
 
 
-def _build(path: Path):
+def _build(path: Path, case=None):
     from .build import build_case
-    case = load_case(path)
+    case = case if case is not None else load_case(path)
     try:
         built = build_case(case, path)
     except (ModelError, BoundaryError) as exc:
@@ -31,8 +31,11 @@ def _build(path: Path):
 
 def cmd_run(args) -> int:
     from .checkpoint import CheckpointError
+    from .jit import start_early
     from .runner import RunDiverged, format_summary, run_analysis
-    built = _build(args.case)
+    case = load_case(args.case)
+    start_early(case)  # first run after an install: compile beside the model's set-up
+    built = _build(args.case, case)
     out = args.resume or args.out or Path("results") / args.case.stem
     try:
         summary = run_analysis(built, out, progress=not args.quiet, resume=args.resume is not None,

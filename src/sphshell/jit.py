@@ -7,7 +7,9 @@ after the other: numba holds a global lock while it compiles, so threads cannot 
 :func:`precompile_explicit` splits it between two processes when the cache is cold:
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or
-   parallel, :mod:`sphshell.kernels`) on a tiny model and writes it to the cache;
+   parallel, :mod:`sphshell.kernels`) on a tiny model and writes it to the cache (the CLI
+   starts it as soon as the case file is read, :func:`start_early`, so that the model's
+   set-up runs beside it);
 2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
    energy pass, configuration update, normal filter) by calling them on the same tiny model
    with the argument types the step loop passes;
@@ -21,11 +23,10 @@ warm cache (the usual case) nothing is started.
 
 from __future__ import annotations
 
+import math
 import os
-import pickle
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numba
@@ -37,6 +38,7 @@ from .explicit import ExplicitSettings, ExplicitSolver, Mechanics, State, Worksp
 from .geometry import rectangular_plate
 from .material import ElasticMaterial, membrane_stiffness
 from .model import model_from_geometry
+from .tangent import rotation_axes
 
 HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
 
@@ -87,7 +89,8 @@ def compile_forces(args: tuple, threads: int) -> None:
 def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        threads: int) -> None:
     """Compile the functions the step loop calls, other than the force pass, with the argument
-    types of its calls (:func:`sphshell.kernels._advance_py`)."""
+    types of its calls (:func:`sphshell.kernels._advance_py`), and those of the time-step
+    estimate's products."""
     numba.set_num_threads(threads)
     k = _variant(threads)
     m, b, st = mech.model, boundary, state
@@ -110,19 +113,31 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     nb = m.neighbours
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
                               m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
+    # and the products of the time-step estimate (explicit.stiffness_product)
+    axes = rotation_axes(m, m.normals)
+    z = np.zeros((m.n, 5))
+    w = np.ones(m.n)
+    kernels.perturbed_configuration(m.positions, m.normals, z, w, w, axes, dt, np.empty((m.n, 3)),
+                                    np.empty((m.n, 3)))
+    kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, 1.0, z)
 
 
-def _start_helper(args: tuple, threads: int):
-    """Start the helper process that compiles the force pass; (process, argument file)."""
-    fd, path = tempfile.mkstemp(prefix="sphshell-jit-", suffix=".pkl")
-    with os.fdopen(fd, "wb") as fh:
-        pickle.dump(args, fh, protocol=pickle.HIGHEST_PROTOCOL)
+def _start_helper(threads: int) -> subprocess.Popen:
+    """Start the helper process that compiles the force pass for ``threads`` on its own tiny
+    problem (the same arrays as :func:`_tiny_problem` here)."""
     env = dict(os.environ)
     src = str(Path(__file__).resolve().parents[1])  # import this very package in the helper
     env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
-    proc = subprocess.Popen([sys.executable, "-m", "sphshell.jit", str(threads), path],
+    return subprocess.Popen([sys.executable, "-m", "sphshell.jit", str(int(threads))],
                             env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    return proc, path
+
+
+def _wait(proc: subprocess.Popen) -> None:
+    try:
+        proc.communicate(timeout=HELPER_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
 
 
 def explicit_kernels_cold(threads: int) -> bool:
@@ -131,31 +146,63 @@ def explicit_kernels_cold(threads: int) -> bool:
     return cache_is_cold(kernels._internal_forces[k]) and cache_is_cold(kernels._advance[k])
 
 
+_COUNTS = {"plate": ("nx", "ny"), "cylindrical_panel": ("n_arc", "n_axial"),
+           "arch": ("n_arc", "n_width"), "annulus": ("n_radial", "n_circ"),
+           "spherical_cap": ("n_meridian", "n_circ")}
+_early: dict[int, subprocess.Popen] = {}  # helpers started before the model was built
+
+
+def threads_of_case(case) -> int | None:
+    """The number of threads an explicit case will run on, if it can be told from the case
+    file alone: the solver's ``threads``, else the default for the particle count of a
+    generated geometry (about the product of its two counts); None for a mesh."""
+    from .explicit import default_threads
+    if case.analysis != "explicit" or case.solver is None:
+        return None
+    if case.solver.threads:
+        return int(case.solver.threads)
+    names = _COUNTS.get(case.geometry.type)
+    if names is None:
+        return None
+    return default_threads(math.prod(int(getattr(case.geometry, k)) for k in names))
+
+
+def start_early(case) -> bool:
+    """Start the force-pass helper of an explicit case before its model is built (the model's
+    set-up then runs beside it), if the cache is cold and the thread count is known from the
+    case file; :func:`precompile_explicit` waits for it. True if one was started."""
+    threads = threads_of_case(case)
+    if threads is None or threads in _early or not explicit_kernels_cold(threads):
+        return False
+    try:
+        _early[threads] = _start_helper(threads)
+    except OSError:
+        return False
+    return True
+
+
 def precompile_explicit(threads: int) -> bool:
     """Compile the explicit solver's kernels for ``threads`` on two processes if the cache is
     cold (module doc); True if it did, False if the cache was warm (nothing done)."""
     threads = int(threads)
+    proc = _early.pop(threads, None)  # started by start_early for this thread count
     if not explicit_kernels_cold(threads):
+        if proc is not None:
+            _wait(proc)
         return False
+    if proc is None:
+        try:
+            proc = _start_helper(threads)
+        except OSError:
+            pass  # no helper: everything compiles here
     model, conditions = _tiny_problem()
     boundary = compile_boundary(model, conditions)
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     state = State.reference(model)
     ws = Workspace.allocate(model.n, outputs=False)
-    proc = path = None
-    try:
-        proc, path = _start_helper(_force_arguments(mech, state, ws), threads)
-    except OSError:
-        pass  # no helper: everything compiles here
     compile_step_parts(mech, boundary, state, ws, threads)
     if proc is not None:
-        try:
-            proc.communicate(timeout=HELPER_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
-        finally:
-            Path(path).unlink(missing_ok=True)
+        _wait(proc)
     # the step loop: its force pass now comes from the cache (or is compiled here)
     solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1.0, threads=threads),
                             global_estimate=False)
@@ -164,10 +211,11 @@ def precompile_explicit(threads: int) -> bool:
 
 
 def _helper_main(argv) -> int:
-    threads, path = int(argv[0]), argv[1]
-    with open(path, "rb") as fh:
-        args = pickle.load(fh)
-    compile_forces(args, threads)
+    threads = int(argv[0])
+    model, _ = _tiny_problem()
+    mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
+    compile_forces(_force_arguments(mech, State.reference(model),
+                                    Workspace.allocate(model.n, outputs=False)), threads)
     return 0
 
 
