@@ -45,8 +45,12 @@ of the force and the energy are applied once per particle instead of once per pa
 a power of two is exact, so the sums are unchanged), and the viscosity tests the sign of the
 approach velocity before it takes a square root. Rotations are composed with scalar 3x3
 products (no temporary arrays, no BLAS call per particle) and the constraint step uses scratch
-arrays allocated once per ``advance`` call. The inner reductions are not vectorised: that would
-reorder the sums (fastmath), which is not used. Memory: neighbour indices are int32, and the
+arrays allocated once per ``advance`` call. The per-particle loops are compiled with one
+"fast math" flag only, ``contract`` (FP_FLAGS): a * b + c may become a fused multiply-add, one
+rounding instead of two (as C compilers do by default), which made the step about 20 % faster
+(25 000 particles: 44 -> 34 ns per pair) and moves results by about 1e-11 relative. Nothing
+else: no reassociation, so the inner reductions keep their order and are not vectorised, and no
+assumption of finite values, so a diverging state still shows as NaN or inf. Memory: neighbour indices are int32, and the
 hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
 of b) from the positions and the per-particle inverse bases instead of reading a stored
 (npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
@@ -76,6 +80,9 @@ from .material import (bending_stiffness, membrane_stiffness, plane_stress_resul
                        transverse_shear_resultant)
 
 _U = np.uint64  # unsigned indices: no negative-index wraparound code in the inner loops
+# fused multiply-add (one rounding for a * b + c) and nothing else of "fast math": no
+# reassociation, no assumption of finite values (module doc, performance notes)
+FP_FLAGS = {"contract"}
 
 
 def _twins(loop):
@@ -89,7 +96,8 @@ def _twins(loop):
     twin.__qualname__ = loop.__qualname__ + "_serial"
     twin.__module__ = loop.__module__
     twin.__doc__ = loop.__doc__
-    return njit(cache=True, parallel=True, nogil=True)(loop), njit(cache=True, nogil=True)(twin)
+    return (njit(cache=True, parallel=True, nogil=True, fastmath=FP_FLAGS)(loop),
+            njit(cache=True, nogil=True, fastmath=FP_FLAGS)(twin))
 
 
 def _variants(func, **calls):
