@@ -212,5 +212,6 @@ def test_time_loop_keeps_no_output_arrays_and_forms_them_on_demand(panel_model):
         assert np.array_equal(before, after)  # the workspace is untouched
     from sphshell.explicit import membrane_strains
     eps = membrane_strains(ws.grad_x, panel_model)
-    assert np.allclose(eps, full.strains[:, :3], rtol=1e-10,
-                       atol=1e-12 * np.abs(full.strains[:, :3]).max())
+    # E = 1/2 (a.a - A.A) is a difference of O(1) metric entries: its roundoff is an absolute
+    # few 1e-16, whatever the strain (the kernel may also fuse its multiply-adds)
+    assert np.allclose(eps, full.strains[:, :3], rtol=1e-10, atol=1e-14)

@@ -136,6 +136,30 @@ def _by_threads(pair, name, doc):
 # --------------------------------------------------------------------------------------------
 # internal forces
 # --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _store_gradient(out, a, g1x, g1y, g1z, g2x, g2y, g2z):
+    """out[a] = [g_1 g_2] (3 x 2): a gradient of Eq. (4), columns along the reference axes."""
+    out[a, 0, 0] = g1x
+    out[a, 1, 0] = g1y
+    out[a, 2, 0] = g1z
+    out[a, 0, 1] = g2x
+    out[a, 1, 1] = g2y
+    out[a, 2, 1] = g2z
+
+
+@njit(cache=True)
+def _store_row8(out, a, v0, v1, v2, v3, v4, v5, v6, v7):
+    """out[a, :] = (v0, ..., v7): a row of resultants or strains (local frame)."""
+    out[a, 0] = v0
+    out[a, 1] = v1
+    out[a, 2] = v2
+    out[a, 3] = v3
+    out[a, 4] = v4
+    out[a, 5] = v5
+    out[a, 6] = v6
+    out[a, 7] = v7
+
+
 def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
                   kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
     n = x.shape[0]
@@ -171,19 +195,9 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
             d2y += dd1 * g1
             d2z += dd2 * g1
         if keep_forces:
-            grad_x[a, 0, 0] = a1x
-            grad_x[a, 1, 0] = a1y
-            grad_x[a, 2, 0] = a1z
-            grad_x[a, 0, 1] = a2x
-            grad_x[a, 1, 1] = a2y
-            grad_x[a, 2, 1] = a2z
+            _store_gradient(grad_x, a, a1x, a1y, a1z, a2x, a2y, a2z)
         if keep_grad_d:
-            grad_d[a, 0, 0] = d1x
-            grad_d[a, 1, 0] = d1y
-            grad_d[a, 2, 0] = d1z
-            grad_d[a, 0, 1] = d2x
-            grad_d[a, 1, 1] = d2y
-            grad_d[a, 2, 1] = d2z
+            _store_gradient(grad_d, a, d1x, d1y, d1z, d2x, d2y, d2z)
         e00, e11, e01 = membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z,
                                         metric_ref[a, 0, 0], metric_ref[a, 1, 1],
                                         metric_ref[a, 0, 1])
@@ -202,23 +216,9 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         M00, M11, M01 = plane_stress_resultant(bending_stiffness(E, nu, t), nu, lk00, lk11, lk01)
         T0, T1 = transverse_shear_resultant(E, nu, t, kshear, lg0, lg1)
         if keep_res:
-            res[a, 0] = N00
-            res[a, 1] = N11
-            res[a, 2] = N01
-            res[a, 3] = M00
-            res[a, 4] = M11
-            res[a, 5] = M01
-            res[a, 6] = T0
-            res[a, 7] = T1
+            _store_row8(res, a, N00, N11, N01, M00, M11, M01, T0, T1)
         if keep_strain:
-            strain[a, 0] = le00
-            strain[a, 1] = le11
-            strain[a, 2] = le01
-            strain[a, 3] = lk00
-            strain[a, 4] = lk11
-            strain[a, 5] = lk01
-            strain[a, 6] = lg0
-            strain[a, 7] = lg1
+            _store_row8(strain, a, le00, le11, le01, lk00, lk11, lk01, lg0, lg1)
         if not keep_forces:
             continue
         A = area[a]
