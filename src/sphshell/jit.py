@@ -11,8 +11,9 @@ after the other: numba holds a global lock while it compiles, so threads cannot 
    starts it as soon as the case file is read, :func:`start_early`, so that the model's
    set-up runs beside it);
 2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
-   energy pass, configuration update, normal filter) by calling them on the same tiny model
-   with the argument types the step loop passes;
+   energy pass, configuration update, normal filter) and the time-step estimate's products by
+   calling them on the same tiny model with the argument types the step loop and the estimate
+   pass;
 3. once the helper is done, the step loop itself is compiled; its force pass is then loaded
    from the cache instead of being compiled a second time.
 
