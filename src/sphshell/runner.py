@@ -52,8 +52,9 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
         "safety_factor": ts.safety_factor,
         "rotary_inertia_scale": ts.rotary_inertia_scale, "steps": solver.nsteps,
         "threads": solver.threads, "memory_bytes": int(nbytes),
-        # ~65 ns per particle-neighbour pair and step at small N on one core (benchmarks/)
-        "run_time_estimate_s": float(solver.nsteps * counts.sum() * 65e-9 / solver.threads),
+        # ~40 ns per particle-neighbour pair and step on one core, 31-40 ns measured by
+        # benchmarks/step_cost.py (session 9), with a margin for the outputs
+        "run_time_estimate_s": float(solver.nsteps * counts.sum() * 40e-9 / solver.threads),
     }
 
 
