@@ -119,7 +119,7 @@ class Workspace:
 
     grad_d, strains and resultants are outputs only (the tangent and the outputs read them):
     the explicit solver's workspace has them empty (no rows, allocate(n, outputs=False)) and the
-    compiled passes then skip them (88 bytes per particle less in the time loop);
+    compiled passes then skip them (176 bytes per particle less in the time loop);
     :meth:`ExplicitSolver.resultants` forms the resultants of the current state on demand and
     :func:`membrane_strains` the membrane strains from grad x.
     """

@@ -37,7 +37,7 @@ from . import kernels
 from .boundary import Force, PrescribedDisplacement, Support, compile_boundary, ramp
 from .explicit import ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace
 from .geometry import rectangular_plate
-from .material import ElasticMaterial, membrane_stiffness
+from .material import ElasticMaterial
 from .model import model_from_geometry
 from .tangent import rotation_axes
 
@@ -79,12 +79,9 @@ def _force_arguments(mech: Mechanics, state: State, ws: Workspace) -> tuple:
 
 
 def compile_forces(args: tuple, threads: int) -> None:
-    """Compile (or load) the internal-force pass for ``threads`` by calling it on ``args``;
-    also the material functions that the solver's Python set-up calls."""
+    """Compile (or load) the internal-force pass for ``threads`` by calling it on ``args``."""
     numba.set_num_threads(threads)
     kernels._internal_forces[_variant(threads)](*args)
-    membrane_stiffness(1.0, 0.3, 1.0)  # hourglass pair stiffness, explicit.py
-    membrane_stiffness(1.0, 0.3, np.ones(2))  # membrane strains of the outputs
 
 
 def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
