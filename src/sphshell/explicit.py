@@ -267,18 +267,28 @@ def internal_forces(mech: Mechanics, x, d, v=None, ws: Workspace | None = None,
     n = mech.model.n
     ws = ws or Workspace.allocate(n)
     v = np.zeros((n, 3)) if v is None else v
-    a = mech.force_args()
     saved = numba.get_num_threads()
     numba.set_num_threads(int(threads or default_threads(n)))
     try:
-        kernels.internal_forces(np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
-                                np.ascontiguousarray(d, float), mech.model.positions,
-                                mech.model.normals, *a,
-                                ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants,
-                                ws.strains, ws.energy, ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+        kernels.internal_forces(*force_call_arguments(mech, x, v, d, ws))
     finally:
         numba.set_num_threads(saved)
     return ws
+
+
+def force_call_arguments(mech: Mechanics, x, v, d, ws: Workspace) -> tuple:
+    """The arguments of :func:`sphshell.kernels.internal_forces` for the configuration
+    (x, v, d) and the workspace that receives the forces (also what sphshell.jit compiles)."""
+    m = mech.model
+    return (np.ascontiguousarray(x, float), np.ascontiguousarray(v, float),
+            np.ascontiguousarray(d, float), m.positions, m.normals, *mech.force_args(),
+            ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants, ws.strains, ws.energy,
+            ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+
+
+def solver_threads(settings: ExplicitSettings, n: int) -> int:
+    """The numba threads an explicit run of n particles uses: the setting, else the default."""
+    return settings.threads or default_threads(n)
 
 
 @dataclass
@@ -598,7 +608,7 @@ class ExplicitSolver:
         self.mech = Mechanics(model, model.mass * settings.mass_scaling,
                               model.rotary_inertia * settings.mass_scaling * s_I,
                               settings.hourglass, settings.viscosity)
-        self.threads = settings.threads or default_threads(model.n)
+        self.threads = solver_threads(settings, model.n)
         self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
         self.ws = Workspace.allocate(model.n, outputs=False)  # also the estimates' scratch
         limit = None

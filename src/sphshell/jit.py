@@ -35,7 +35,8 @@ import numpy as np
 
 from . import kernels
 from .boundary import Force, PrescribedDisplacement, Support, compile_boundary, ramp
-from .explicit import ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace
+from .explicit import (ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace,
+                       force_call_arguments)
 from .geometry import rectangular_plate
 from .material import ElasticMaterial
 from .model import model_from_geometry
@@ -69,13 +70,6 @@ def _tiny_problem():
                   PrescribedDisplacement(g.sets["x1"], {"ux": -0.01}, ramp(1.0)),
                   Force(g.sets["x1"], (0.0, 0.0, 1e-3), ramp(1.0))]
     return model, conditions
-
-
-def _force_arguments(mech: Mechanics, state: State, ws: Workspace) -> tuple:
-    """The arguments of :func:`sphshell.kernels.internal_forces`, as the solver passes them."""
-    m = mech.model
-    return (state.x, state.v, state.d, m.positions, m.normals, *mech.force_args(),
-            *ws.as_tuple()[:12])
 
 
 def compile_forces(args: tuple, threads: int) -> None:
@@ -212,8 +206,9 @@ def _helper_main(argv) -> int:
     threads = int(argv[0])
     model, _ = _tiny_problem()
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
-    compile_forces(_force_arguments(mech, State.reference(model),
-                                    Workspace.allocate(model.n, outputs=False)), threads)
+    st = State.reference(model)
+    compile_forces(force_call_arguments(mech, st.x, st.v, st.d,
+                                        Workspace.allocate(model.n, outputs=False)), threads)
     return 0
 
 

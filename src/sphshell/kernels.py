@@ -50,8 +50,8 @@ arrays allocated once per ``advance`` call. The per-particle loops are compiled 
 rounding instead of two (as C compilers do by default), which made the step about 20 % faster
 (25 000 particles: 44 -> 34 ns per pair) and moves results by about 1e-11 relative. Nothing
 else: no reassociation, so the inner reductions keep their order and are not vectorised, and no
-assumption of finite values, so a diverging state still shows as NaN or inf. Memory: neighbour indices are int32, and the
-hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
+assumption of finite values, so a diverging state still shows as NaN or inf. Memory: neighbour
+indices are int32, and the hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
 of b) from the positions and the per-particle inverse bases instead of reading a stored
 (npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
 k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
@@ -983,7 +983,8 @@ def perturbed_configuration(x, d, z, w_t, w_r, axes, step, x_out, d_out):
 @njit(cache=True, nogil=True)
 def add_generalized_forces(f_cons, tau, axes, coef, out):
     """out (n, 5) += coef (f, tau . e_1, tau . e_2): -dPi/dq of an internal-force evaluation
-    in the generalised coordinates (translations, rotations about the axes e)."""
+    in the generalised coordinates (translations, rotations about the axes e), accumulated in
+    place; :func:`sphshell.tangent.generalized_forces_of` returns the same as a new array."""
     n = f_cons.shape[0]
     for a in range(n):
         for k in range(3):

@@ -19,7 +19,7 @@ from .build import BuiltCase
 from .case import HistorySpec
 from .checkpoint import (CheckpointError, case_digest, load_checkpoint, restore, save_checkpoint,
                          save_static_checkpoint)
-from .explicit import DivergenceError, ExplicitSolver, default_threads
+from .explicit import DivergenceError, ExplicitSolver, solver_threads
 from .jit import explicit_kernels_cold, precompile_explicit
 from .results import (FieldWriter, HistoryWriter, evaluate_history, history_columns,
                       history_extremes, limit_load, make_plots, preload_postprocessing,
@@ -141,7 +141,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     case = built.case
     case_text = built.file.read_text(encoding="utf-8")
     digest = case_digest(case_text)
-    threads = built.settings.threads or default_threads(built.model.n)
+    threads = solver_threads(built.settings, built.model.n)
     if explicit_kernels_cold(threads):  # first run after an install or upgrade
         if progress:
             print("compiling the solver's kernels (first run only; cached afterwards) ...",
