@@ -181,13 +181,15 @@ def test_full_and_modified_newton_follow_the_same_path(tmp_path, monkeypatch):
     import sphshell.static as static
     from sphshell.static import StaticSettings, StaticSolver
     count = {"n": 0}
-    real = static.OrderedFactors.__init__
 
-    def counting(self, *args):
-        count["n"] += 1
-        real(self, *args)
+    def counting(real):
+        def init(self, *args):
+            count["n"] += 1  # attempts: a failed band Cholesky counts as one
+            real(self, *args)
+        return init
 
-    monkeypatch.setattr(static.OrderedFactors, "__init__", counting)
+    for factors in (static.OrderedFactors, static.BandCholesky):
+        monkeypatch.setattr(factors, "__init__", counting(factors.__init__))
     path = _variant(tmp_path, COLUMN, "column_newton", 'analysis = "static"')
     try:
         built = build_case(load_case(path), path)
@@ -304,6 +306,75 @@ def test_ordered_factors_solve_and_eigenpairs_in_the_original_ordering():
     assert np.allclose(np.sort(vals), nearest, atol=1e-9)
     for lam, v in zip(vals, vecs.T):
         assert np.linalg.norm(A @ v - lam * v) < 1e-8
+
+
+def _band_of(A, order):
+    """LAPACK lower band storage of A[order][:, order] and its half-bandwidth."""
+    B = A[order][:, order].tocoo()
+    b = int(np.max(np.abs(B.row - B.col)))
+    ab = np.zeros((b + 1, A.shape[0]), order="F")
+    low = B.row >= B.col
+    ab[B.row[low] - B.col[low], B.col[low]] = B.data[low]
+    return ab
+
+
+def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
+    """Band Cholesky in the reverse Cuthill-McKee ordering of the pattern gives the solution and
+    the eigenpairs nearest zero of the unpermuted positive definite matrix; it refuses an
+    indefinite one, whose LU tells by its pivots (inertia) that it is not positive definite."""
+    import scipy.sparse as sp
+    from sphshell.static import (BandCholesky, NotPositiveDefinite, OrderedFactors,
+                                 band_is_cheaper, factorize, fill_reducing_order)
+    rng = np.random.default_rng(5)
+    n = 80
+    R = sp.random(n, n, density=0.05, random_state=rng)
+    A = (R + R.T).tocsc()
+    shift = float(np.max(np.abs(np.linalg.eigvalsh(A.toarray())))) + 0.5
+    P = (A + sp.diags(np.full(n, shift))).tocsc()  # positive definite, lowest eigenvalue >= 0.5
+    cheaper, order, b = band_is_cheaper(P, factorize(P))
+    assert sorted(order) == list(range(n)) and b > 0
+    f = BandCholesky(_band_of(P, order), order)
+    rhs = rng.standard_normal(n)
+    assert np.allclose(P @ f.solve(rhs), rhs, atol=1e-10) and f.positive_definite
+    vals, vecs = f.eigenpairs_nearest_zero(3)
+    dense = np.linalg.eigvalsh(P.toarray())
+    assert np.allclose(np.sort(vals), dense[:3], atol=1e-9)
+    for lam, v in zip(vals, vecs.T):
+        assert np.linalg.norm(P @ v - lam * v) < 1e-8
+    # shifted to put one eigenvalue below zero: no Cholesky; the LU's inertia says so
+    low = float(dense[0])
+    Q = (P - sp.diags(np.full(n, low + 0.5 * (dense[1] - low)))).tocsc()
+    with pytest.raises(NotPositiveDefinite):
+        BandCholesky(_band_of(Q, order), order)
+    ordering = fill_reducing_order(Q)
+    assert OrderedFactors(Q[ordering][:, ordering].tocsc(), ordering).positive_definite in (
+        False, None)  # None: the LU interchanged rows, its pivots do not tell
+    ordering = fill_reducing_order(P)
+    assert OrderedFactors(P[ordering][:, ordering].tocsc(), ordering).positive_definite
+
+
+def test_arch_path_is_positive_definite_and_needs_no_eigenvalue_computation(monkeypatch):
+    """Under the crown's prescribed displacement the arch's K_FF stays positive definite to
+    110 mm (the limit point is one of the crown load, not of K_FF): the band Cholesky factors
+    tell so at every converged increment, and no eigenvalue is computed along the path."""
+    import sphshell.static as static
+    from sphshell.static import StaticSettings, StaticSolver
+    path = ROOT / "examples" / "semicircular_arch_static.toml"
+    built = build_case(load_case(path), path)
+    calls = {"n": 0}
+    real = static.StaticSolver._lowest_of
+
+    def counting(self, lu):
+        calls["n"] += 1
+        return real(self, lu)
+
+    monkeypatch.setattr(static.StaticSolver, "_lowest_of", counting)
+    sv = StaticSolver(built.model, built.conditions,
+                      StaticSettings(lpf_max=0.6, initial_increment=0.01))
+    assert sv.use_band
+    res = sv.run()
+    assert res.converged and sv.lpf == pytest.approx(0.6)
+    assert all(e == np.inf for e in res.lowest_eigenvalue) and calls["n"] == 0
 
 
 def test_modified_newton_rejects_a_stale_step_that_raises_the_residual():

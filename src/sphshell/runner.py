@@ -340,6 +340,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True, resume: 
         solver = StaticSolver(built.model, built.conditions, settings)
     except UnderSupportedError as exc:
         raise CaseError(built.file, "supports", str(exc)) from None
+    preload_postprocessing()  # while the path is followed (its kernels release the GIL)
     case_text = built.file.read_text(encoding="utf-8")
     digest = case_digest(case_text)
     start = None

@@ -45,6 +45,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
+from scipy.sparse.csgraph import reverse_cuthill_mckee
+from threadpoolctl import threadpool_limits
 
 from .boundary import BoundaryArrays, compile_boundary
 from .buckling import _gram_schmidt, reference_state
@@ -170,11 +173,12 @@ class UnderSupportedError(ValueError):
 DOF_NAMES = ("ux", "uy", "uz", "r1", "r2")
 
 
-def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int) -> np.ndarray | None:
+def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int):
     """Raise UnderSupportedError naming the DOFs of a zero-stiffness mode of K_FF, if any.
 
-    Returns the fill-reducing ordering that the check's factorisation chose for the pattern of
-    K_FF (see :func:`fill_reducing_order`), or None where that factorisation failed."""
+    Returns the check's sparse LU (SuperLU) of K_FF shifted, whose column ordering is the
+    fill-reducing ordering for the pattern of K_FF (see :func:`fill_reducing_order`), or None
+    where that factorisation failed."""
     diag = float(np.max(np.abs(K_ff.diagonal()))) or 1.0
     sigma = -1e-6 * diag
     K = K_ff.tocsc()
@@ -186,14 +190,13 @@ def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int) -> np.ndarray |
         lu = factorize(shifted)
     except RuntimeError:
         return None
-    order = np.argsort(lu.perm_c)
     try:
         OPinv = spla.LinearOperator(K.shape, matvec=lu.solve, dtype=float)
         vals, vecs = spla.eigsh(K, k=1, sigma=sigma, which="LM", OPinv=OPinv)
     except (RuntimeError, spla.ArpackNoConvergence):
-        return order
+        return lu
     if vals[0] > 1e-9 * diag:
-        return order
+        return lu
     full = np.zeros(5 * n)
     full[free] = vecs[:, 0]
     share = (full.reshape(n, 5) ** 2).sum(axis=0)
@@ -244,6 +247,16 @@ class OrderedFactors:
         x[self.order] = self.lu.solve(b[self.order])
         return x
 
+    @property
+    def positive_definite(self) -> bool | None:
+        """Whether K_FF is positive definite, from the inertia of its factors, or None where
+        they do not tell: without row interchanges the LU of a symmetric matrix is L D L^T
+        (U = D L^T), whose pivots D have the signs of its eigenvalues (Sylvester's law of
+        inertia; Golub & Van Loan, Matrix Computations, Sec. 8.1.1)."""
+        if not np.array_equal(self.lu.perm_r, np.arange(self.K.shape[0])):
+            return None
+        return bool(np.all(self.lu.U.diagonal() > 0.0))
+
     def eigenpairs_nearest_zero(self, k: int):
         """The k eigenpairs of K_FF nearest zero (shift-invert about 0 with these factors; a
         Lanczos basis of 4k + 1 vectors, which needs 14 solves where eigsh's default of 20
@@ -255,6 +268,97 @@ class OrderedFactors:
         out = np.empty_like(vecs)
         out[self.order] = vecs
         return vals, out
+
+
+class NotPositiveDefinite(np.linalg.LinAlgError):
+    """K_FF has an eigenvalue <= 0: no Cholesky factors exist."""
+
+
+BAND_FLOP_RATIO = 2.0  # band Cholesky chosen while its flops are at most twice the sparse LU's
+BAND_STORAGE_RATIO = 2.0  # ... and its storage at most twice the LU's factors
+
+
+def band_is_cheaper(pattern: sp.spmatrix, lu) -> tuple[bool, np.ndarray, int]:
+    """Whether the band Cholesky of a symmetric matrix of this pattern (every stored entry) in
+    reverse Cuthill-McKee order is cheaper than the sparse LU ``lu`` (SuperLU, of the same
+    pattern in its fill-reducing order); also that order and its half-bandwidth b.
+
+    Counts: dpbtrf does k_j (k_j + 1) / 2 multiply-adds at column j (k_j = min(b, n - 1 - j)),
+    about sum k_j^2 flops; the LU does 2 l_k u_k at pivot k (l_k, u_k the off-diagonal entries
+    of column k of L and row k of U). Per flop the band factorisation is about 4x faster here
+    (LAPACK's blocked dpbtrf runs on level-3 BLAS, SuperLU on level 2: 28-47 against 6-11
+    GFlop/s on one core for the 9 x 93 and 13 x 139 arches, the hinged roof and the
+    hemisphere), so the band is taken while it needs at most BAND_FLOP_RATIO times the LU's
+    flops and BAND_STORAGE_RATIO times its storage (its storage grows as n b, which on large
+    two-dimensional models outgrows the LU's)."""
+    A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
+                      shape=pattern.shape)
+    order = reverse_cuthill_mckee(A, symmetric_mode=True)
+    n = A.shape[0]
+    rows, cols = A[order][:, order].nonzero()
+    b = int(np.max(np.abs(rows - cols))) if rows.size else 0
+    k = np.minimum(b, n - 1 - np.arange(n)).astype(np.float64)
+    band_flops, band_storage = float(np.sum(k * k)), n * (b + 1)
+    if lu is None:
+        return False, order, b
+    L, U = lu.L.tocsc(), lu.U.tocsr()
+    lu_flops = float(np.sum(2.0 * (np.diff(L.indptr) - 1) * (np.diff(U.indptr) - 1)))
+    lu_storage = L.nnz + U.nnz
+    cheaper = (band_flops <= BAND_FLOP_RATIO * lu_flops
+               and band_storage <= BAND_STORAGE_RATIO * lu_storage)
+    return cheaper, order, b
+
+
+class BandCholesky:
+    """K_FF = L L^T in LAPACK band storage (dpbtrf, through scipy.linalg.lapack), in a
+    band-reducing ordering fixed for the model (reverse Cuthill-McKee). It exists only for
+    positive definite K_FF (a failed factorisation raises NotPositiveDefinite), so it also
+    tells that a state is stable without an eigenvalue computation. ``ab`` holds the lower
+    band of K_FF[order][:, order] (ab[i - j, j] = K[i, j]) in Fortran order and is overwritten
+    by the factor. The BLAS runs on ``threads`` threads: OpenBLAS's threads spin-wait, and a
+    two-thread factorisation of the 9 x 93 arch took 2.9 s instead of 0.02 s while the other
+    core was busy (measured)."""
+
+    positive_definite = True
+
+    def __init__(self, ab: np.ndarray, order: np.ndarray, threads: int = 1):
+        self.order, self.threads = order, threads
+        with threadpool_limits(limits=threads, user_api="blas"):
+            self.c, info = lapack.dpbtrf(ab, lower=1, overwrite_ab=1)
+        if info > 0:
+            raise NotPositiveDefinite(f"leading minor {info} of K_FF is not positive")
+        if info < 0:
+            raise ValueError(f"dpbtrf: illegal argument {-info}")
+
+    def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
+        with threadpool_limits(limits=self.threads, user_api="blas"):
+            x, info = lapack.dpbtrs(self.c, b, lower=1)
+        if info != 0:
+            raise ValueError(f"dpbtrs: illegal argument {-info}")
+        return x
+
+    def solve(self, b: np.ndarray) -> np.ndarray:
+        x = np.empty_like(b)
+        x[self.order] = self._solve_ordered(b[self.order])
+        return x
+
+    def eigenpairs_nearest_zero(self, k: int):
+        """As OrderedFactors.eigenpairs_nearest_zero. In ARPACK's shift-invert mode for a
+        standard problem (mode 3, sigma given with OPinv) only OPinv = K^-1 is applied (ARPACK
+        Users' Guide, Sec. 3.2); K enters eigsh for its shape only."""
+        n = self.c.shape[1]
+        shape = (n, n)
+        OPinv = spla.LinearOperator(shape, matvec=self._solve_ordered, dtype=float)
+        vals, vecs = spla.eigsh(spla.LinearOperator(shape, matvec=_not_applied, dtype=float),
+                                k=k, sigma=0.0, which="LM", OPinv=OPinv,
+                                ncv=min(n - 1, 4 * k + 1))
+        out = np.empty_like(vecs)
+        out[self.order] = vecs
+        return vals, out
+
+
+def _not_applied(v):
+    raise NotImplementedError("shift-invert with OPinv does not apply K")
 
 
 class SubmatrixMaps:
@@ -282,6 +386,24 @@ class SubmatrixMaps:
         """Also gather K_FF in the ordering order (K_FF[order][:, order])."""
         self.order = order
         self.ff_ordered = self._gather(self._tag_ff[order][:, order])
+
+    def set_band(self, order: np.ndarray, b: int):
+        """Also gather the lower band of K_FF[order][:, order] (half-bandwidth b) into LAPACK
+        band storage: ab[i - j, j] = K[i, j], (b + 1) x n in Fortran order."""
+        self.band_order, self.band = order, b
+        t = self._tag_ff[order][:, order].tocoo()
+        low = t.row >= t.col
+        target = (t.row[low] - t.col[low]) + t.col[low].astype(np.int64) * (b + 1)
+        by_target = np.argsort(target)  # writes in memory order: 1.6x faster (13 x 139 arch)
+        self.band_source = t.data[low].astype(np.int64)[by_target] - 1
+        self.band_target = target[by_target]
+        self.band_shape = (b + 1, t.shape[0])
+
+    def free_free_band(self, K) -> np.ndarray:
+        self._check(K)
+        ab = np.zeros(self.band_shape, order="F")
+        ab.ravel(order="K")[self.band_target] = K.data[self.band_source]
+        return ab
 
     def _check(self, K):
         if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
@@ -369,8 +491,14 @@ class StaticSolver:
         self.force_floor = (4.0 * np.finfo(float).eps * float(np.max(np.abs(model.positions)))
                             * max(float(diag[:, :3].max()), float(diag[:, 3:].max()) / Lc))
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
-        order = check_supported(self._Kff(), self.free, n)  # its factorisation's ordering
-        self._blocks.set_ordering(fill_reducing_order(self._Kff()) if order is None else order)
+        lu = check_supported(self._Kff(), self.free, n)  # its factorisation's ordering
+        self._blocks.set_ordering(fill_reducing_order(self._Kff()) if lu is None
+                                  else np.argsort(lu.perm_c))
+        # positive definite tangents are factorised by band Cholesky where that is cheaper
+        # (9 x 93 arch: 0.016 s against the LU's 0.11 s), the others by the sparse LU
+        self.use_band, band_order, b = band_is_cheaper(self._Kff(), lu)
+        if self.use_band:
+            self._blocks.set_band(band_order, b)
 
     # ------------------------------------------------------------------ state
     def _fixed_rotations(self) -> np.ndarray:
@@ -474,8 +602,16 @@ class StaticSolver:
         return self._blocks.free_free(self.K)
 
     def _factor(self):
-        """LU factors of K_FF of the current state (computed once per state)."""
+        """Factors of K_FF of the current state (computed once per state): band Cholesky where
+        the model chose it and K_FF is positive definite, else the sparse LU."""
         if self._lu is None:
+            if self.use_band:
+                try:
+                    self._lu = BandCholesky(self._blocks.free_free_band(self.K),
+                                            self._blocks.band_order, self.threads)
+                    return self._lu
+                except NotPositiveDefinite:
+                    pass
             self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K), self._blocks.order)
         return self._lu
 
@@ -491,13 +627,30 @@ class StaticSolver:
         (shift-invert about 0, with the factors of K_FF that the next increment reuses). Just past
         a bifurcation the critical eigenvalue is negative while the next one may be closer to
         zero: the lowest, not the nearest, is the one whose mode starts the secondary branch."""
-        n = int(np.count_nonzero(self.free))
-        if n < 3:
-            return float("nan"), None
         try:
             lu = self._factor()
         except RuntimeError:
             return float("nan"), None  # singular tangent: no eigenvalue estimate
+        return self._lowest_of(lu)
+
+    def stability(self):
+        """(lowest eigenvalue, mode) as lowest_eigenvalue, but (inf, None) where the factors of
+        K_FF show it positive definite (a band Cholesky exists, or the LU's pivots are all
+        positive): what the path-following loop needs is the sign of the lowest eigenvalue, and
+        its value only where it has changed sign (9 x 93 arch: 21 eigenvalue computations,
+        3.4 s of a 9.4 s run, none of them negative)."""
+        try:
+            lu = self._factor()
+        except RuntimeError:
+            return float("nan"), None
+        if lu.positive_definite:
+            return math.inf, None
+        return self._lowest_of(lu)
+
+    def _lowest_of(self, lu):
+        n = int(np.count_nonzero(self.free))
+        if n < 3:
+            return float("nan"), None
         k = min(3, n - 2)
         try:
             vals, vecs = lu.eigenpairs_nearest_zero(k)
@@ -530,8 +683,7 @@ class StaticSolver:
             ds0 = math.sqrt(self._norm2(s.initial_increment * du_t, s.initial_increment))
             ds = self._ds0 = ds0
             prev = (s.initial_increment * du_t, s.initial_increment)
-            eig_prev, _ = (self.lowest_eigenvalue() if s.detect_bifurcation
-                           else (float("nan"), None))
+            eig_prev, _ = (self.stability() if s.detect_bifurcation else (float("nan"), None))
             curve = [(0.0, float(response(self)))]  # (arc length, response), smooth stretch
             lpf_hist = [0.0]
             switched = just_switched = False
@@ -549,6 +701,10 @@ class StaticSolver:
             ds_uncut = resume.ds_uncut
             first = resume.attempt + 1
         for inc in range(first, s.max_increments + 1):
+            try:
+                self._factor()  # (the predictor's), so that the snapshot keeps them
+            except RuntimeError:
+                pass
             snap = self.snapshot()
             ok, iters, step = self._increment(ds, prev)
             if not ok and s.newton == "modified":
@@ -571,7 +727,11 @@ class StaticSolver:
                                    f"length cut to {ds:.3g}")
                     break
                 continue
-            eig, mode = self.lowest_eigenvalue() if s.detect_bifurcation else (float("nan"), None)
+            eig, mode = self.stability() if s.detect_bifurcation else (float("nan"), None)
+            if eig < 0 and math.isinf(eig_prev):
+                # the start of the step was positive definite, its eigenvalue not computed:
+                # compute it now from the start state's factors, kept by the snapshot
+                eig_prev = self._lowest_of(snap[6])[0] if snap[6] is not None else float("nan")
             if (s.method != "newton" and eig_prev > 0 > eig and self.lpf > lpf_hist[-1]
                     and closing_in < 3 and eig_prev / (eig_prev - eig) < 0.75):
                 # the lowest eigenvalue crossed zero early in the step (a long step may even

@@ -170,7 +170,7 @@ def generalized_forces(mech: Mechanics, x, d, axes) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 # local Hessians
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, H):
     """H_a (n, 15, 15): Hessian of A_a w_a in z_a = (a1, a2, d1, d2, d), material + initial
     stress. Covariant strains e = [eps00 eps11 eps01 kap00 kap11 kap01 gam0 gam1] (kinematics),
@@ -259,7 +259,7 @@ def _local_hessians(grad_x, grad_d, d, Kl, strains, thick, area, E, nu, kshear, 
             H[a, 12 + m, 3 + m] += A * s7
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _hourglass_blocks(ptr, rev, coef, k, gs, dn, Hyd, Hyo):
     """Hessian of Pi_hg in y = (x_a, a1_a, a2_a, d_a), scalar blocks acting as (x) I_3:
     diagonal Hyd (n, 4, 4) and, for pair p = (a, b), the block (a, b) in Hyo[p].
@@ -306,7 +306,7 @@ def _hourglass_blocks(ptr, rev, coef, k, gs, dn, Hyd, Hyo):
                 Hyo[p, 3, 0] += c
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _normal_mismatch(x, d, X, N0, ptr, idx, rev, coef, grad_x, thick, mode, g, gs, cn, e, mm):
     """Per ordered pair p = (a, b): the hourglass mismatch e_p (as the time loop forms it, from
     the pair coordinates coef), m_p = (d_a + d_b)/2, g[p] (kernels.normal_mismatch_weight),
@@ -333,7 +333,7 @@ def _normal_mismatch(x, d, X, N0, ptr, idx, rev, coef, grad_x, thick, mode, g, g
             cn[p] = c_n if mode == 2 else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _normal_rank_one_rows(ptr, idx, rev, G, gsum, coef, e, mm, Tv, rows, cols, vals):
     """COO rows of ds/dq for the pairs a < b (row = pair index p), s = e_p . m_p: the rank-one
     part -k g ds ds^T of the bending-scaled normal penalty (both ordered pairs: 2 k g). Returns
@@ -378,7 +378,7 @@ def _normal_rank_one_rows(ptr, idx, rev, G, gsum, coef, e, mm, Tv, rows, cols, v
     return z
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _director_rank_one_rows(ptr, idx, x, mm, Tv, rows, cols, vals):
     """COO rows of dc/dq for the pairs a < b (row = pair index), c = (x_b - x_a).m - const:
     -m on x_a, m on x_b, 1/2 (x_b - x_a).t_k on the rotations of a and b. Returns the count."""
@@ -408,7 +408,7 @@ def _director_rank_one_rows(ptr, idx, x, mm, Tv, rows, cols, vals):
     return z
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _hourglass_stage_a(nchunk, ptr, idx, G, gsum, Hyd, Hyo, rptr2, rcol2, Y):
     """Y[a, c] = sum_{b in S_a} Hy_ab[0:3, 0:3] w^_bc  (3-vectors on the 2-ring of a), with
     w^_bc = (delta_bc, w_bc) the weights of x_c in (x_b, a1_b, a2_b)."""
@@ -445,7 +445,7 @@ def _hourglass_stage_a(nchunk, ptr, idx, G, gsum, Hyd, Hyo, rptr2, rcol2, Y):
                 slot[rcol2[s]] = -1
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, parallel=True, nogil=True)
 def _fill(nchunk, ptr, idx, rev, G, gsum, H, Tv, Gd, hg, Hyd, Hyo, Y, rptr2, rcol2, rptr3,
           rcol3, indptr, indices, data):
     """Rows of the tangent (CSR, sorted), particle by particle (row-wise gather, no race).
@@ -803,7 +803,7 @@ def _with_normal_rank_one(m, K, khg, g, mode, x, coef, e, mm, Tv):
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _scatter_rows(uptr, uind, aptr, aind, adata, out):
     """out (pattern uptr/uind, sorted) += A (sorted, pattern a subset of it), row by row."""
     for i in range(len(uptr) - 1):
