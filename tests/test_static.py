@@ -308,10 +308,15 @@ def test_ordered_factors_solve_and_eigenpairs_in_the_original_ordering():
         assert np.linalg.norm(A @ v - lam * v) < 1e-8
 
 
-def _band_of(A, order):
-    """LAPACK lower band storage of A[order][:, order] and its half-bandwidth."""
+def _band_of(A, order, general=False):
+    """LAPACK band storage of A[order][:, order]: the lower band (dpbtrf), or the general band
+    with room for the fill (dgbtrf)."""
     B = A[order][:, order].tocoo()
     b = int(np.max(np.abs(B.row - B.col)))
+    if general:
+        ab = np.zeros((3 * b + 1, A.shape[0]), order="F")
+        ab[2 * b + B.row - B.col, B.col] = B.data
+        return ab
     ab = np.zeros((b + 1, A.shape[0]), order="F")
     low = B.row >= B.col
     ab[B.row[low] - B.col[low], B.col[low]] = B.data[low]
@@ -321,18 +326,19 @@ def _band_of(A, order):
 def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
     """Band Cholesky in the reverse Cuthill-McKee ordering of the pattern gives the solution and
     the eigenpairs nearest zero of the unpermuted positive definite matrix; it refuses an
-    indefinite one, whose LU tells by its pivots (inertia) that it is not positive definite."""
+    indefinite one, which the band LU solves, and whose sparse LU tells by its pivots (inertia)
+    that it is not positive definite."""
     import scipy.sparse as sp
-    from sphshell.static import (BandCholesky, NotPositiveDefinite, OrderedFactors,
-                                 band_is_cheaper, factorize, fill_reducing_order)
+    from sphshell.static import (BandCholesky, BandLU, NotPositiveDefinite, OrderedFactors,
+                                 band_layout, fill_reducing_order)
     rng = np.random.default_rng(5)
     n = 80
     R = sp.random(n, n, density=0.05, random_state=rng)
     A = (R + R.T).tocsc()
     shift = float(np.max(np.abs(np.linalg.eigvalsh(A.toarray())))) + 0.5
     P = (A + sp.diags(np.full(n, shift))).tocsc()  # positive definite, lowest eigenvalue >= 0.5
-    cheaper, order, b = band_is_cheaper(P, factorize(P))
-    assert sorted(order) == list(range(n)) and b > 0
+    order, b = band_layout(P)
+    assert sorted(order) == list(range(n)) and 0 < b < n - 1
     f = BandCholesky(_band_of(P, order), order)
     rhs = rng.standard_normal(n)
     assert np.allclose(P @ f.solve(rhs), rhs, atol=1e-10) and f.positive_definite
@@ -346,6 +352,12 @@ def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
     Q = (P - sp.diags(np.full(n, low + 0.5 * (dense[1] - low)))).tocsc()
     with pytest.raises(NotPositiveDefinite):
         BandCholesky(_band_of(Q, order), order)
+    g = BandLU(_band_of(Q, order, general=True), b, order)
+    assert np.allclose(Q @ g.solve(rhs), rhs, atol=1e-9)
+    vals, _ = g.eigenpairs_nearest_zero(2)
+    dense_q = np.linalg.eigvalsh(Q.toarray())
+    assert np.allclose(np.sort(vals), np.sort(dense_q[np.argsort(np.abs(dense_q))[:2]]),
+                       atol=1e-9)
     ordering = fill_reducing_order(Q)
     assert OrderedFactors(Q[ordering][:, ordering].tocsc(), ordering).positive_definite in (
         False, None)  # None: the LU interchanged rows, its pivots do not tell

@@ -161,6 +161,8 @@ class PathState:
                    bool(scalars["just_switched"]), float(scalars["ds_uncut"]), result)
 
 
+import os
+_EXPERIMENT = os.environ.get("SPH_QPRED") == "1"
 MIN_TURN_COSINE = 0.5  # arc length: a converged increment more than 60 degrees off the predictor
 LIMIT_MODE_COSINE = 0.5  # a critical mode within 60 degrees of K^-1 q: a limit point
 # is rejected (the step is cut)
@@ -173,22 +175,26 @@ class UnderSupportedError(ValueError):
 DOF_NAMES = ("ux", "uy", "uz", "r1", "r2")
 
 
-def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int):
+def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int, factorize_shifted=None):
     """Raise UnderSupportedError naming the DOFs of a zero-stiffness mode of K_FF, if any.
 
-    Returns the check's sparse LU (SuperLU) of K_FF shifted, whose column ordering is the
-    fill-reducing ordering for the pattern of K_FF (see :func:`fill_reducing_order`), or None
-    where that factorisation failed."""
+    ``factorize_shifted(sigma)`` returns factors of K_FF - sigma I (anything with a ``solve``);
+    by default the sparse LU (SuperLU) of :func:`factorize`. Returns those factors (the LU's
+    column ordering is the fill-reducing ordering for the pattern of K_FF, see
+    :func:`fill_reducing_order`), or None where the factorisation failed."""
     diag = float(np.max(np.abs(K_ff.diagonal()))) or 1.0
     sigma = -1e-6 * diag
     K = K_ff.tocsc()
-    shifted = K.copy()  # K - sigma I with the pattern of K, stored zeros included (a sparse
-    shifted.setdiag(K.diagonal() - sigma)  # difference would drop them, and the ordering too)
+    if factorize_shifted is None:
+        def factorize_shifted(sigma):
+            shifted = K.copy()  # K - sigma I with the pattern of K, stored zeros included (a
+            shifted.setdiag(K.diagonal() - sigma)  # sparse difference would drop them, and
+            return factorize(shifted)  # the ordering too)
     try:
-        # shift-invert with the factors of factorize (minimum degree on K + K^T: eigsh's own
-        # splu with the default ordering took 3x longer, 9.8 s on a 41 x 49 roof)
-        lu = factorize(shifted)
-    except RuntimeError:
+        # shift-invert with these factors (minimum degree on K + K^T: eigsh's own splu with
+        # the default ordering took 3x longer, 9.8 s on a 41 x 49 roof)
+        lu = factorize_shifted(sigma)
+    except (RuntimeError, np.linalg.LinAlgError):
         return None
     try:
         OPinv = spla.LinearOperator(K.shape, matvec=lu.solve, dtype=float)
@@ -274,39 +280,43 @@ class NotPositiveDefinite(np.linalg.LinAlgError):
     """K_FF has an eigenvalue <= 0: no Cholesky factors exist."""
 
 
-BAND_FLOP_RATIO = 2.0  # band Cholesky chosen while its flops are at most twice the sparse LU's
-BAND_STORAGE_RATIO = 2.0  # ... and its storage at most twice the LU's factors
+BAND_STORAGE_RATIO = 10.0  # band factors chosen while their storage n (b + 1) is at most
+#                            this many times the entries of K_FF
 
 
-def band_is_cheaper(pattern: sp.spmatrix, lu) -> tuple[bool, np.ndarray, int]:
-    """Whether the band Cholesky of a symmetric matrix of this pattern (every stored entry) in
-    reverse Cuthill-McKee order is cheaper than the sparse LU ``lu`` (SuperLU, of the same
-    pattern in its fill-reducing order); also that order and its half-bandwidth b.
-
-    Counts: dpbtrf does k_j (k_j + 1) / 2 multiply-adds at column j (k_j = min(b, n - 1 - j)),
-    about sum k_j^2 flops; the LU does 2 l_k u_k at pivot k (l_k, u_k the off-diagonal entries
-    of column k of L and row k of U). Per flop the band factorisation is about 4x faster here
-    (LAPACK's blocked dpbtrf runs on level-3 BLAS, SuperLU on level 2: 28-47 against 6-11
-    GFlop/s on one core for the 9 x 93 and 13 x 139 arches, the hinged roof and the
-    hemisphere), so the band is taken while it needs at most BAND_FLOP_RATIO times the LU's
-    flops and BAND_STORAGE_RATIO times its storage (its storage grows as n b, which on large
-    two-dimensional models outgrows the LU's)."""
+def band_layout(pattern: sp.spmatrix) -> tuple[np.ndarray, int]:
+    """Reverse Cuthill-McKee ordering of a symmetric pattern (every stored entry) and the
+    half-bandwidth b of the reordered matrix."""
     A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
                       shape=pattern.shape)
     order = reverse_cuthill_mckee(A, symmetric_mode=True)
-    n = A.shape[0]
     rows, cols = A[order][:, order].nonzero()
-    b = int(np.max(np.abs(rows - cols))) if rows.size else 0
-    k = np.minimum(b, n - 1 - np.arange(n)).astype(np.float64)
-    band_flops, band_storage = float(np.sum(k * k)), n * (b + 1)
-    if lu is None:
-        return False, order, b
-    L, U = lu.L.tocsc(), lu.U.tocsr()
-    lu_flops = float(np.sum(2.0 * (np.diff(L.indptr) - 1) * (np.diff(U.indptr) - 1)))
-    lu_storage = L.nnz + U.nnz
-    cheaper = (band_flops <= BAND_FLOP_RATIO * lu_flops
-               and band_storage <= BAND_STORAGE_RATIO * lu_storage)
-    return cheaper, order, b
+    return order, int(np.max(np.abs(rows - cols))) if rows.size else 0
+
+
+def band_is_cheaper(pattern: sp.spmatrix, b: int) -> bool:
+    """Whether band factors (half-bandwidth b) are to be preferred to the sparse LU: while
+    their storage n (b + 1) is at most BAND_STORAGE_RATIO times the entries of K_FF.
+
+    Measured on one core, band Cholesky (LAPACK's blocked dpbtrf, level-3 BLAS, 28-47
+    GFlop/s) against SuperLU in minimum-degree order (level 2, 2.5-11 GFlop/s), per
+    factorisation, with the storage ratio:
+
+    ========================  =======  ======  =======  ======
+    tangent                   unknowns  ratio   band     LU
+    ========================  =======  ======  =======  ======
+    arch 9 x 93               4 086     1.1     0.016 s  0.11 s
+    arch 13 x 139             8 892     1.4     0.064 s  0.41 s
+    hinged roof               2 079     2.3     0.027 s  0.10 s
+    hemisphere (large defl.)  11 938    4.5     1.27 s   5.57 s
+    Scordelis-Lo 41 x 49      9 840     4.6     0.69 s   2.08 s
+    plate 61 x 61             18 300    8.1     3.1 s    8.6 s
+    plate 91 x 91             40 950    12.1    16.4 s   40.3 s
+    ========================  =======  ======  =======  ======
+
+    The band is faster on all of them, by less as the models grow in two dimensions, where its
+    storage grows as n^1.5 (1.5 GB for the 91 x 91 plate); the ratio bounds that."""
+    return pattern.shape[0] * (b + 1) <= BAND_STORAGE_RATIO * max(pattern.nnz, 1)
 
 
 class BandCholesky:
@@ -346,7 +356,7 @@ class BandCholesky:
         """As OrderedFactors.eigenpairs_nearest_zero. In ARPACK's shift-invert mode for a
         standard problem (mode 3, sigma given with OPinv) only OPinv = K^-1 is applied (ARPACK
         Users' Guide, Sec. 3.2); K enters eigsh for its shape only."""
-        n = self.c.shape[1]
+        n = self.order.shape[0]
         shape = (n, n)
         OPinv = spla.LinearOperator(shape, matvec=self._solve_ordered, dtype=float)
         vals, vecs = spla.eigsh(spla.LinearOperator(shape, matvec=_not_applied, dtype=float),
@@ -355,6 +365,34 @@ class BandCholesky:
         out = np.empty_like(vecs)
         out[self.order] = vecs
         return vals, out
+
+
+class BandLU:
+    """K_FF = P L U in LAPACK general band storage (dgbtrf, partial pivoting) in the same
+    ordering as BandCholesky, for the states whose K_FF is not positive definite (its band
+    Cholesky failed; 4 times its flops, cheaper than a sparse LU on these models). ``ab`` holds
+    K[i, j] at ab[2 b + i - j, j] ((3 b + 1) x n, Fortran order), overwritten by the factors."""
+
+    positive_definite = False  # (only formed where the Cholesky factorisation failed)
+
+    def __init__(self, ab: np.ndarray, b: int, order: np.ndarray, threads: int = 1):
+        self.order, self.b, self.threads = order, b, threads
+        with threadpool_limits(limits=threads, user_api="blas"):
+            self.lu, self.piv, info = lapack.dgbtrf(ab, b, b, overwrite_ab=1)
+        if info > 0:
+            raise RuntimeError(f"K_FF is singular (zero pivot {info})")  # as splu does
+        if info < 0:
+            raise ValueError(f"dgbtrf: illegal argument {-info}")
+
+    def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
+        with threadpool_limits(limits=self.threads, user_api="blas"):
+            x, info = lapack.dgbtrs(self.lu, self.b, self.b, b, self.piv)
+        if info != 0:
+            raise ValueError(f"dgbtrs: illegal argument {-info}")
+        return x
+
+    solve = BandCholesky.solve
+    eigenpairs_nearest_zero = BandCholesky.eigenpairs_nearest_zero
 
 
 def _not_applied(v):
@@ -399,10 +437,28 @@ class SubmatrixMaps:
         self.band_target = target[by_target]
         self.band_shape = (b + 1, t.shape[0])
 
-    def free_free_band(self, K) -> np.ndarray:
+    def free_free_band(self, K, sigma: float = 0.0) -> np.ndarray:
+        """The lower band of K_FF - sigma I (see set_band)."""
         self._check(K)
         ab = np.zeros(self.band_shape, order="F")
         ab.ravel(order="K")[self.band_target] = K.data[self.band_source]
+        if sigma:
+            ab[0] -= sigma
+        return ab
+
+    def free_free_general_band(self, K) -> np.ndarray:
+        """K_FF[order][:, order] in LAPACK's general band storage for dgbtrf: K[i, j] at
+        ab[2 b + i - j, j], (3 b + 1) x n in Fortran order (b rows above for the fill)."""
+        self._check(K)
+        if not hasattr(self, "general_target"):
+            t = self._tag_ff[self.band_order][:, self.band_order].tocoo()
+            b = self.band
+            target = (2 * b + t.row - t.col) + t.col.astype(np.int64) * (3 * b + 1)
+            by_target = np.argsort(target)
+            self.general_source = t.data.astype(np.int64)[by_target] - 1
+            self.general_target = target[by_target]
+        ab = np.zeros((3 * self.band + 1, self.band_shape[1]), order="F")
+        ab.ravel(order="K")[self.general_target] = K.data[self.general_source]
         return ab
 
     def _check(self, K):
@@ -477,6 +533,7 @@ class StaticSolver:
         self._lu = None
         self._ds0 = None  # the first arc length (run): the scale of cut-backs under Newton
         self.tangent_current = False
+        self._steps = []
         if settings.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full', got {settings.newton!r}")
         self.prescribed = self.constrained & (self.u_hat != 0.0)  # driven by lambda
@@ -491,14 +548,18 @@ class StaticSolver:
         self.force_floor = (4.0 * np.finfo(float).eps * float(np.max(np.abs(model.positions)))
                             * max(float(diag[:, :3].max()), float(diag[:, 3:].max()) / Lc))
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
-        lu = check_supported(self._Kff(), self.free, n)  # its factorisation's ordering
-        self._blocks.set_ordering(fill_reducing_order(self._Kff()) if lu is None
-                                  else np.argsort(lu.perm_c))
-        # positive definite tangents are factorised by band Cholesky where that is cheaper
-        # (9 x 93 arch: 0.016 s against the LU's 0.11 s), the others by the sparse LU
-        self.use_band, band_order, b = band_is_cheaper(self._Kff(), lu)
+        # tangents are factorised in band storage where that is cheaper (band_is_cheaper; 9 x 93
+        # arch: 0.016 s against the sparse LU's 0.11 s), by Cholesky where positive definite
+        K_ff = self._Kff()
+        band_order, b = band_layout(K_ff)
+        self.use_band = band_is_cheaper(K_ff, b)
         if self.use_band:
             self._blocks.set_band(band_order, b)
+            check_supported(K_ff, self.free, n, self._band_factors)
+        else:
+            lu = check_supported(K_ff, self.free, n)  # its factorisation's ordering
+            self._blocks.set_ordering(fill_reducing_order(K_ff) if lu is None
+                                      else np.argsort(lu.perm_c))
 
     # ------------------------------------------------------------------ state
     def _fixed_rotations(self) -> np.ndarray:
@@ -601,18 +662,27 @@ class StaticSolver:
     def _Kff(self):
         return self._blocks.free_free(self.K)
 
+    def _band_factors(self, sigma: float = 0.0):
+        """Band factors of K_FF - sigma I of the current tangent: Cholesky, or where that does
+        not exist (not positive definite) the band LU."""
+        m = self._blocks
+        try:
+            return BandCholesky(m.free_free_band(self.K, sigma), m.band_order, self.threads)
+        except NotPositiveDefinite:
+            ab = m.free_free_general_band(self.K)
+            if sigma:
+                ab[2 * m.band] -= sigma
+            return BandLU(ab, m.band, m.band_order, self.threads)
+
     def _factor(self):
-        """Factors of K_FF of the current state (computed once per state): band Cholesky where
-        the model chose it and K_FF is positive definite, else the sparse LU."""
+        """Factors of K_FF of the current state (computed once per state): band factors where
+        the model chose them, else the sparse LU."""
         if self._lu is None:
             if self.use_band:
-                try:
-                    self._lu = BandCholesky(self._blocks.free_free_band(self.K),
-                                            self._blocks.band_order, self.threads)
-                    return self._lu
-                except NotPositiveDefinite:
-                    pass
-            self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K), self._blocks.order)
+                self._lu = self._band_factors()
+            else:
+                self._lu = OrderedFactors(self._blocks.free_free_ordered(self.K),
+                                          self._blocks.order)
         return self._lu
 
     def _load_vector(self):
@@ -746,6 +816,7 @@ class StaticSolver:
             ds_switch = max(ds, ds_uncut) if closing_in else ds
             closing_in = 0
             prev = step
+            self._steps = (self._steps + [(step[0], step[1], math.sqrt(self._norm2(*step)))])[-2:]
             res.lpf.append(self.lpf)
             accepted = len(res.lpf)  # converged increments (retries and cut-backs not counted)
             self.step_count = accepted
@@ -777,6 +848,7 @@ class StaticSolver:
                                                          eig_before, eig))
                 if s.branch_switch and not switched and mode is not None:
                     prev = (self._switch_branch(mode, ds_switch), 0.0)  # go on along the mode
+                    self._steps = []
                     switched = just_switched = True
                     curve = [(0.0, float(response(self)))]  # the switch is a jump in y
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
@@ -879,6 +951,11 @@ class StaticSolver:
                 dl = s.lpf_max - self.lpf  # last increment: land on lpf_max by Newton
                 fixed_lpf = True
         Du = dl * du_t
+        if not fixed_lpf and _EXPERIMENT and len(self._steps) == 2:
+            (a, la, h1), (b, lb, h2) = self._steps
+            d1 = (b / h2 - a / h1) / (h1 + h2)  # u'' / 2
+            Du = (b / h2 + d1 * h2) * ds + d1 * ds * ds
+            dl = (lb / h2 + (lb / h2 - la / h1) / (h1 + h2) * h2) * ds + (lb / h2 - la / h1) / (h1 + h2) * ds * ds
         predictor = (Du.copy(), dl)  # the direction the converged increment is checked against
         self._apply(Du, dl, tangent=not modified)
         Dl = dl
