@@ -161,8 +161,6 @@ class PathState:
                    bool(scalars["just_switched"]), float(scalars["ds_uncut"]), result)
 
 
-import os
-_EXPERIMENT = os.environ.get("SPH_QPRED") == "1"
 MIN_TURN_COSINE = 0.5  # arc length: a converged increment more than 60 degrees off the predictor
 LIMIT_MODE_COSINE = 0.5  # a critical mode within 60 degrees of K^-1 q: a limit point
 # is rejected (the step is cut)
@@ -533,7 +531,6 @@ class StaticSolver:
         self._lu = None
         self._ds0 = None  # the first arc length (run): the scale of cut-backs under Newton
         self.tangent_current = False
-        self._steps = []
         if settings.newton not in ("modified", "full"):
             raise ValueError(f"newton must be 'modified' or 'full', got {settings.newton!r}")
         self.prescribed = self.constrained & (self.u_hat != 0.0)  # driven by lambda
@@ -816,7 +813,6 @@ class StaticSolver:
             ds_switch = max(ds, ds_uncut) if closing_in else ds
             closing_in = 0
             prev = step
-            self._steps = (self._steps + [(step[0], step[1], math.sqrt(self._norm2(*step)))])[-2:]
             res.lpf.append(self.lpf)
             accepted = len(res.lpf)  # converged increments (retries and cut-backs not counted)
             self.step_count = accepted
@@ -848,7 +844,6 @@ class StaticSolver:
                                                          eig_before, eig))
                 if s.branch_switch and not switched and mode is not None:
                     prev = (self._switch_branch(mode, ds_switch), 0.0)  # go on along the mode
-                    self._steps = []
                     switched = just_switched = True
                     curve = [(0.0, float(response(self)))]  # the switch is a jump in y
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
@@ -951,11 +946,6 @@ class StaticSolver:
                 dl = s.lpf_max - self.lpf  # last increment: land on lpf_max by Newton
                 fixed_lpf = True
         Du = dl * du_t
-        if not fixed_lpf and _EXPERIMENT and len(self._steps) == 2:
-            (a, la, h1), (b, lb, h2) = self._steps
-            d1 = (b / h2 - a / h1) / (h1 + h2)  # u'' / 2
-            Du = (b / h2 + d1 * h2) * ds + d1 * ds * ds
-            dl = (lb / h2 + (lb / h2 - la / h1) / (h1 + h2) * h2) * ds + (lb / h2 - la / h1) / (h1 + h2) * ds * ds
         predictor = (Du.copy(), dl)  # the direction the converged increment is checked against
         self._apply(Du, dl, tangent=not modified)
         Dl = dl
