@@ -47,13 +47,14 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.linalg import lapack
 from scipy.sparse.csgraph import reverse_cuthill_mckee
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from .boundary import BoundaryArrays, compile_boundary
 from .buckling import _gram_schmidt, reference_state
 from .explicit import Energies, Mechanics, State, Workspace, default_threads, internal_forces
 from .model import Model
-from .tangent import apply_increment, generalized_forces_of, rotation_axes, tangent_and_forces
+from .tangent import (apply_increment, generalized_forces_of, rotation_axes, scatter_entries,
+                      tangent_and_forces)
 
 
 @dataclass
@@ -274,6 +275,16 @@ class OrderedFactors:
         return vals, out
 
 
+_BLAS = []  # the process's ThreadpoolController, found once (finding it takes 1.6 ms)
+
+
+def blas_threads(threads: int):
+    """Context in which the BLAS runs on ``threads`` threads."""
+    if not _BLAS:
+        _BLAS.append(ThreadpoolController())
+    return _BLAS[0].limit(limits=threads, user_api="blas")
+
+
 class NotPositiveDefinite(np.linalg.LinAlgError):
     """K_FF has an eigenvalue <= 0: no Cholesky factors exist."""
 
@@ -331,7 +342,7 @@ class BandCholesky:
 
     def __init__(self, ab: np.ndarray, order: np.ndarray, threads: int = 1):
         self.order, self.threads = order, threads
-        with threadpool_limits(limits=threads, user_api="blas"):
+        with blas_threads(threads):
             self.c, info = lapack.dpbtrf(ab, lower=1, overwrite_ab=1)
         if info > 0:
             raise NotPositiveDefinite(f"leading minor {info} of K_FF is not positive")
@@ -339,7 +350,7 @@ class BandCholesky:
             raise ValueError(f"dpbtrf: illegal argument {-info}")
 
     def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
-        with threadpool_limits(limits=self.threads, user_api="blas"):
+        with blas_threads(self.threads):
             x, info = lapack.dpbtrs(self.c, b, lower=1)
         if info != 0:
             raise ValueError(f"dpbtrs: illegal argument {-info}")
@@ -375,7 +386,7 @@ class BandLU:
 
     def __init__(self, ab: np.ndarray, b: int, order: np.ndarray, threads: int = 1):
         self.order, self.b, self.threads = order, b, threads
-        with threadpool_limits(limits=threads, user_api="blas"):
+        with blas_threads(threads):
             self.lu, self.piv, info = lapack.dgbtrf(ab, b, b, overwrite_ab=1)
         if info > 0:
             raise RuntimeError(f"K_FF is singular (zero pivot {info})")  # as splu does
@@ -383,7 +394,7 @@ class BandLU:
             raise ValueError(f"dgbtrf: illegal argument {-info}")
 
     def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
-        with threadpool_limits(limits=self.threads, user_api="blas"):
+        with blas_threads(self.threads):
             x, info = lapack.dgbtrs(self.lu, self.b, self.b, b, self.piv)
         if info != 0:
             raise ValueError(f"dgbtrs: illegal argument {-info}")
@@ -439,25 +450,22 @@ class SubmatrixMaps:
         """The lower band of K_FF - sigma I (see set_band)."""
         self._check(K)
         ab = np.zeros(self.band_shape, order="F")
-        ab.ravel(order="K")[self.band_target] = K.data[self.band_source]
+        scatter_entries(K.data, self.band_source, self.band_target, ab.ravel(order="K"))
         if sigma:
             ab[0] -= sigma
         return ab
 
-    def free_free_general_band(self, K) -> np.ndarray:
-        """K_FF[order][:, order] in LAPACK's general band storage for dgbtrf: K[i, j] at
-        ab[2 b + i - j, j], (3 b + 1) x n in Fortran order (b rows above for the fill)."""
-        self._check(K)
-        if not hasattr(self, "general_target"):
-            t = self._tag_ff[self.band_order][:, self.band_order].tocoo()
-            b = self.band
-            target = (2 * b + t.row - t.col) + t.col.astype(np.int64) * (3 * b + 1)
-            by_target = np.argsort(target)
-            self.general_source = t.data.astype(np.int64)[by_target] - 1
-            self.general_target = target[by_target]
-        ab = np.zeros((3 * self.band + 1, self.band_shape[1]), order="F")
-        ab.ravel(order="K")[self.general_target] = K.data[self.general_source]
-        return ab
+    @staticmethod
+    def general_band(ab: np.ndarray) -> np.ndarray:
+        """A symmetric matrix's lower band (ab[i - j, j] = K[i, j], b + 1 rows) in LAPACK's
+        general band storage for dgbtrf: K[i, j] at g[2 b + i - j, j], 3 b + 1 rows (the top
+        b rows for the fill), Fortran order; the upper band by symmetry, K[i, j] = K[j, i]."""
+        b, n = ab.shape[0] - 1, ab.shape[1]
+        g = np.zeros((3 * b + 1, n), order="F")
+        g[2 * b:] = ab  # diagonal and below
+        for k in range(1, b + 1):  # k-th superdiagonal: K[j - k, j] = K[j, j - k] = ab[k, j - k]
+            g[2 * b - k, k:] = ab[k, :n - k]
+        return g
 
     def _check(self, K):
         if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
@@ -666,9 +674,7 @@ class StaticSolver:
         try:
             return BandCholesky(m.free_free_band(self.K, sigma), m.band_order, self.threads)
         except NotPositiveDefinite:
-            ab = m.free_free_general_band(self.K)
-            if sigma:
-                ab[2 * m.band] -= sigma
+            ab = m.general_band(m.free_free_band(self.K, sigma))
             return BandLU(ab, m.band, m.band_order, self.threads)
 
     def _factor(self):

@@ -825,3 +825,11 @@ def tangent_stiffness(mech: Mechanics, x, d, frames_now=None, return_axes: bool 
     """
     K, _, axes = tangent_and_forces(mech, x, d, frames_now, threads)
     return (K, axes) if return_axes else K
+
+
+@njit(cache=True, nogil=True)
+def scatter_entries(data, source, target, out):
+    """out[target[k]] = data[source[k]]: a tangent's stored entries into another storage (the
+    static solver's band of K_FF; targets ascending, so that the writes stream)."""
+    for k in range(source.shape[0]):
+        out[target[k]] = data[source[k]]
