@@ -3,7 +3,10 @@ continuation (Riks 1979; Crisfield 1981, cylindrical constraint) with automatic 
 cut-back on divergence, limit- and bifurcation-point detection and branch switching.
 
 Same discretisation as the explicit solver: the residual is -dPi/dq plus the external loads,
-the tangent the exact Hessian of :mod:`sphshell.tangent`. The load proportionality factor
+the tangent the exact Hessian of :mod:`sphshell.tangent`. K_FF is factorised in band storage
+(reverse Cuthill-McKee order; LAPACK's Cholesky, or its band LU where K_FF is not positive
+definite) where that storage is at most BAND_STORAGE_RATIO times K_FF's entries, otherwise by
+the sparse LU of SuperLU in minimum-degree order. The load proportionality factor
 lambda (LPF) scales every load and every prescribed displacement of the case at once (their
 amplitudes are ignored: a static analysis follows lambda, not time), so that
 
@@ -26,8 +29,12 @@ the floor. Without it a limit load is only as good as the nearest increment (the
 arch: samples 9.6 mm apart around the peak, 0.45 % below it).
 
 Critical points. A limit point is where lambda passes a maximum along the path; a bifurcation
-point is where the lowest eigenvalue of K_FF changes sign while lambda keeps increasing
-(eigsh, shift-invert about 0). When the (linearly interpolated) crossing lies in the first three
+point is where the lowest eigenvalue of K_FF changes sign while lambda keeps increasing. Its
+sign comes with the factorisation of every converged state's tangent, which the next predictor
+needs anyway: a Cholesky factorisation exists only for a positive definite K_FF, and the pivots
+of an LU without row interchanges have the signs of the eigenvalues (Sylvester's law of
+inertia). Its value (eigsh, shift-invert about 0) is computed only where it may be negative,
+and then also for the start of that increment. When the (linearly interpolated) crossing lies in the first three
 quarters of an arc-length increment, the increment is undone and retried with the arc length
 cut so that the crossing falls at 7/8 of it (at most three times per crossing), so that a
 long step cannot jump across a knee onto the unstable side of a path (the imperfect column's
@@ -98,7 +105,8 @@ class CriticalPoint:
 class StaticResult:
     lpf: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
-    lowest_eigenvalue: list = field(default_factory=list)
+    lowest_eigenvalue: list = field(default_factory=list)  # inf: positive definite (its
+    #                                                          value was not needed)
     critical_points: list = field(default_factory=list)
     converged: bool = True
     message: str = ""
