@@ -342,9 +342,10 @@ class BandCholesky:
     positive definite K_FF (a failed factorisation raises NotPositiveDefinite), so it also
     tells that a state is stable without an eigenvalue computation. ``ab`` holds the lower
     band of K_FF[order][:, order] (ab[i - j, j] = K[i, j]) in Fortran order and is overwritten
-    by the factor. The BLAS runs on ``threads`` threads: OpenBLAS's threads spin-wait, and a
-    two-thread factorisation of the 9 x 93 arch took 2.9 s instead of 0.02 s while the other
-    core was busy (measured)."""
+    by the factor. The BLAS runs on ``threads`` threads, by default one: OpenBLAS's threads
+    spin-wait, and while the other core was busy a two-thread factorisation of the 9 x 93 arch
+    took 2.9 s instead of 0.02 s, of the hemisphere's tangent 7-11 s instead of 1.1 s (on a
+    quiet machine: 0.61 s), measured."""
 
     positive_definite = True
 
@@ -680,10 +681,10 @@ class StaticSolver:
         not exist (not positive definite) the band LU."""
         m = self._blocks
         try:
-            return BandCholesky(m.free_free_band(self.K, sigma), m.band_order, self.threads)
+            return BandCholesky(m.free_free_band(self.K, sigma), m.band_order)
         except NotPositiveDefinite:
             ab = m.general_band(m.free_free_band(self.K, sigma))
-            return BandLU(ab, m.band, m.band_order, self.threads)
+            return BandLU(ab, m.band, m.band_order)
 
     def _factor(self):
         """Factors of K_FF of the current state (computed once per state): band factors where
