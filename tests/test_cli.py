@@ -130,3 +130,35 @@ def test_hourglass_share_and_its_warning():
     quiet = format_summary({**base, "hourglass_share": 0.08})
     assert "hourglass energy: 8.0 % of the stored energy" in quiet and "warning" not in quiet
     assert "warning: the hourglass control" in format_summary({**base, "hourglass_share": 0.2})
+
+
+def test_field_writer_writes_off_the_solver_thread_in_order_and_raises_its_errors(tmp_path,
+                                                                               monkeypatch):
+    """The writer thread writes the files handed over, in order; the .pvd lists them all once
+    it is closed; a failed write is raised by the next call, not lost in the thread."""
+    from sphshell.build import build_case
+    from sphshell.case import load_case
+    from sphshell.explicit import ExplicitSolver
+    from sphshell.results import FieldWriter
+    path = tmp_path / "plate.toml"
+    _write_toml(path, small_case())
+    built = build_case(load_case(path), path)
+    solver = ExplicitSolver(built.model, built.conditions, built.settings)
+    fw = FieldWriter(tmp_path / "out", built.model)
+    for k in range(3):
+        solver.state.t = 0.1 * k
+        fw.write(solver)
+    fw.close()
+    out = tmp_path / "out"
+    pvd = (out / "fields.pvd").read_text()
+    names = [line.split('file="')[1].split('"')[0] for line in pvd.splitlines() if "file=" in line]
+    assert names == [f"fields/step_{k:05d}.vtu" for k in range(3)] == [e[1] for e in fw.entries]
+    assert all((out / n).exists() for n in names)
+    assert not list((out / "fields").glob("*.tmp.vtu"))
+
+    import meshio
+    monkeypatch.setattr(meshio, "write", lambda *a, **k: (_ for _ in ()).throw(OSError("full")))
+    fw.write(solver)
+    with pytest.raises(OSError, match="full"):
+        fw.wait()
+    fw.close()  # the error is raised once

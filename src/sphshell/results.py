@@ -105,16 +105,26 @@ def von_mises_surfaces(resultants: np.ndarray, thickness: np.ndarray):
 
 
 class FieldWriter:
-    """VTU files of the particle fields and the ParaView .pvd collection listing them."""
+    """VTU files of the particle fields and the ParaView .pvd collection listing them.
+
+    Off the solver's path: ``write`` copies the fields of the current state and hands the file
+    to a writer thread (meshio; 24 ms per file for the 13 x 139 arch, which the solver's kernels,
+    releasing the GIL, overlap), one file at a time and in order. ``entries`` lists every field
+    handed over; the .pvd lists those on disk. ``wait`` returns once the files handed over are
+    written (checkpoints call it, so that a checkpoint lists no file in flight), ``close`` at the
+    end of a run; a failed write is raised by the next call."""
 
     def __init__(self, directory: Path, model, entries=None):
         self.dir = directory
         (directory / "fields").mkdir(parents=True, exist_ok=True)
         self.model = model
         self.entries: list[tuple[float, str]] = list(entries or [])
+        self._writer: threading.Thread | None = None
+        self._error: BaseException | None = None
 
     def write(self, solver):
         import meshio
+        self.wait()
         m, st, ws = self.model, solver.state, solver.ws
         res = ws.resultants if len(ws.resultants) == m.n else solver.resultants()
         top, bottom = von_mises_surfaces(res, m.thickness)
@@ -128,14 +138,32 @@ class FieldWriter:
             "reaction_force": ws.reaction_force.copy(),
         }
         name = f"fields/step_{len(self.entries):05d}.vtu"
-        tmp = self.dir / (name + ".tmp.vtu")
-        meshio.write(tmp, meshio.Mesh(st.x.copy(), cells, point_data=point_data))
-        os.replace(tmp, self.dir / name)
+        mesh = meshio.Mesh(st.x.copy(), cells, point_data=point_data)
         self.entries.append((float(st.t), name))
-        self._write_pvd()
+        written = list(self.entries)
+        self._writer = threading.Thread(target=self._write_file, args=(mesh, name, written),
+                                        name="sphshell-fields")
+        self._writer.start()
 
-    def _write_pvd(self):
-        write_pvd(self.dir, self.entries)
+    def _write_file(self, mesh, name, entries):
+        import meshio
+        try:
+            tmp = self.dir / (name + ".tmp.vtu")
+            meshio.write(tmp, mesh)
+            os.replace(tmp, self.dir / name)
+            write_pvd(self.dir, entries)
+        except BaseException as exc:  # raised in the solver's thread by wait()
+            self._error = exc
+
+    def wait(self):
+        if self._writer is not None:
+            self._writer.join()
+            self._writer = None
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    close = wait
 
 
 def write_pvd(directory: Path, entries):

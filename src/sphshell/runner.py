@@ -180,6 +180,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
     def checkpoint(snapshot=None, bk=None):
         if snapshot is not None:
             restore(solver, snapshot)
+        fields.wait()  # the checkpoint lists no field file still being written
         save_checkpoint(out, solver, bk or book)
         last_checkpoint[0] = time.perf_counter()
 
@@ -222,6 +223,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
         book = good["book"]
     if not fields.entries or fields.entries[-1][0] < solver.state.t:
         fields.write(solver)
+    fields.close()
     hist.close()
     if status != "completed":  # an interrupt may have cut a row short: keep the good rows
         _truncate_history(out / "history.csv", book["history_rows"])
@@ -367,6 +369,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True, resume: 
     def write_checkpoint():
         if latest[0] is not None:
             arrays, scalars, meta = latest[0]
+            fields.wait()  # the checkpoint lists no field file still being written
             save_static_checkpoint(out, arrays, scalars, meta)
             saved_at[0] = time.perf_counter()
 
@@ -410,6 +413,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True, resume: 
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t0
+    fields.close()
     hist.close()
     header, data = read_history(out / "history.csv")
     summary = {"case": case.name, "sphshell_version": __version__, "analysis": "static",
