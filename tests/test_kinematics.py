@@ -88,6 +88,34 @@ def test_pure_bending_of_a_strip_gives_exact_moment(steel, order, integration):
     assert np.max(np.abs(ws.strains[check | (order == 1 and integration), :3])) < 1e-5
 
 
+def _strong_bending_errors(steel, nx, ny, kappa):
+    """Interior particles of the Euler column's strip (200 x 10 mm, nx x ny) rolled to the
+    curvature kappa: relative error of kappa11, and the membrane strain eps11 (exactly 0)."""
+    m = model_from_geometry(rectangular_plate(200.0, 10.0, nx, ny), 5.0, steel)
+    s = m.positions[:, 0]
+    x = np.stack([np.sin(kappa * s) / kappa, m.positions[:, 1], (1 - np.cos(kappa * s)) / kappa],
+                 axis=1)
+    d = np.stack([-np.sin(kappa * s), np.zeros_like(s), np.cos(kappa * s)], axis=1)
+    ws = internal_forces(_mech(m, 0.0), x, d)
+    inner = (s > 30.0) & (s < 170.0)
+    return (float(np.mean(np.abs(ws.strains[inner, 3]))) / kappa - 1.0,
+            float(np.mean(ws.strains[inner, 0])))
+
+
+def test_strong_bending_errors_fall_as_the_spacing_squared(steel):
+    """Where the column's static path is soft at large shortening (50 x 5: -2.26 % against the
+    elastica at 60 mm, -0.8 % of it discretisation): at the elastica's largest curvature there,
+    kappa = 0.0437 / mm (kappa dx = 0.18 along the 50-particle length), the corrected gradients
+    of the rolled-up x and d carry their cubic truncation error. The curvature reads about 1 %
+    low and a membrane strain of -5.3e-3 appears (the real one under the 25.5 kN load is
+    -2.4e-3), so the strip bends with less moment and stretches where it is curved, both soft;
+    both fall as the spacing squared (measured ratio 4.1-4.4 at 100 x 10)."""
+    k50, e50 = _strong_bending_errors(steel, 50, 5, 0.0437)
+    k100, e100 = _strong_bending_errors(steel, 100, 10, 0.0437)
+    assert -0.012 < k50 < -0.009 and -6e-3 < e50 < -4.5e-3  # measured -1.04 %, -5.30e-3
+    assert k50 / k100 > 3.5 and e50 / e100 > 3.5
+
+
 def test_forces_are_the_derivative_of_the_energy(panel_model):
     """Variationally consistent form: f = -dPi/dx (directional derivative check)."""
     m = panel_model
