@@ -66,6 +66,9 @@ def arch_ladder(sizes=ARCH_LADDER):
                                                           Path(tmp)))
             rows.append({"model": size, "explicit_30ms_s": ex_wall, "static_s": st_wall,
                          "ratio": st_wall / ex_wall,
+                         "explicit_solver_s": ex.get("wall_time_s"),
+                         "static_solver_s": st.get("wall_time_s"),
+                         "solver_ratio": st["wall_time_s"] / ex["wall_time_s"],
                          "explicit_limit_load": ex.get("limit_load", {}).get("value"),
                          "static_limit_load": st.get("limit_load", {}).get("value")})
     return rows
@@ -104,8 +107,10 @@ def main():
     print(f"static / explicit (3 ms) wall time, arch 5x47: {st / ex:.2f} (target <= 0.1)")
     for r in result.get("arch_static_vs_quasistatic_explicit", []):
         print(f"arch {r['model']:>7s}: static {r['static_s']:7.1f} s, explicit 30 ms "
-              f"{r['explicit_30ms_s']:7.1f} s, ratio {r['ratio']:.3f} (target <= 0.1); limit "
-              f"loads {r['static_limit_load']:.0f} / {r['explicit_limit_load']:.0f} N")
+              f"{r['explicit_30ms_s']:7.1f} s, ratio {r['ratio']:.3f} (target <= 0.1; solvers "
+              f"alone {r['static_solver_s']:.1f} / {r['explicit_solver_s']:.1f} s, "
+              f"{r['solver_ratio']:.3f}); limit loads {r['static_limit_load']:.0f} / "
+              f"{r['explicit_limit_load']:.0f} N")
     print(format_row(ccx) if ccx else "ccx (CalculiX) not installed: CalculiX row skipped")
 
 
