@@ -307,8 +307,9 @@ def band_layout(pattern: sp.spmatrix) -> tuple[np.ndarray, int]:
     A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
                       shape=pattern.shape)
     order = reverse_cuthill_mckee(A, symmetric_mode=True)
-    rows, cols = A[order][:, order].nonzero()
-    return order, int(np.max(np.abs(rows - cols))) if rows.size else 0
+    position = np.argsort(order)  # of each unknown in the new order
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    return order, int(np.max(np.abs(position[rows] - position[A.indices]))) if A.nnz else 0
 
 
 def band_is_cheaper(pattern: sp.spmatrix, b: int) -> bool:
@@ -447,9 +448,11 @@ class SubmatrixMaps:
         """Also gather the lower band of K_FF[order][:, order] (half-bandwidth b) into LAPACK
         band storage: ab[i - j, j] = K[i, j], (b + 1) x n in Fortran order."""
         self.band_order, self.band = order, b
-        t = self._tag_ff[order][:, order].tocoo()
-        low = t.row >= t.col
-        target = (t.row[low] - t.col[low]) + t.col[low].astype(np.int64) * (b + 1)
+        t = self._tag_ff.tocoo()
+        position = np.argsort(order)  # K_FF[order][:, order][i, j] = K_FF[order[i], order[j]]
+        row, col = position[t.row], position[t.col]
+        low = row >= col
+        target = (row[low] - col[low]) + col[low].astype(np.int64) * (b + 1)
         by_target = np.argsort(target)  # writes in memory order: 1.6x faster (13 x 139 arch)
         self.band_source = t.data[low].astype(np.int64)[by_target] - 1
         self.band_target = target[by_target]
