@@ -389,6 +389,28 @@ def test_arch_path_is_positive_definite_and_needs_no_eigenvalue_computation(monk
     assert all(e == np.inf for e in res.lowest_eigenvalue) and calls["n"] == 0
 
 
+def test_band_and_sparse_lu_factors_follow_the_same_path(monkeypatch):
+    """The arch's path with its band Cholesky factors and with the sparse LU (the factors of
+    models whose band would be too large): the same increments and states; the LU's pivots
+    tell, as the Cholesky factors do, that K_FF stays positive definite."""
+    import sphshell.static as static
+    from sphshell.static import StaticSettings, StaticSolver
+    path = ROOT / "examples" / "semicircular_arch_static.toml"
+    built = build_case(load_case(path), path)
+    runs = {}
+    for ratio in (static.BAND_STORAGE_RATIO, 0.0):
+        monkeypatch.setattr(static, "BAND_STORAGE_RATIO", ratio)
+        sv = StaticSolver(built.model, built.conditions,
+                          StaticSettings(lpf_max=0.3, initial_increment=0.01))
+        assert sv.use_band == (ratio > 0)
+        res = sv.run()
+        assert res.converged and all(e == np.inf for e in res.lowest_eigenvalue)
+        runs[ratio > 0] = (res.lpf, res.iterations, sv.state.x.copy())
+    assert runs[True][1] == runs[False][1]
+    assert np.allclose(runs[True][0], runs[False][0], rtol=1e-9)
+    assert np.allclose(runs[True][2], runs[False][2], rtol=0, atol=1e-8)
+
+
 def test_modified_newton_rejects_a_stale_step_that_raises_the_residual():
     """A thin cantilever under an end load: the tangent of the unloaded strip turns the
     membrane residual of the bent predictor into bending (measured: 150 -> 1.2e8). The stale
