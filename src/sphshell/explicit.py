@@ -12,7 +12,8 @@ and both are reported:
   ("auto" makes omega_r <= 2 c_m / s, as is usual for explicit shells);
 * the global estimate 2 / omega_max of the linearised discrete model (free body, lumped
   masses and rotary inertias), omega_max^2 the largest eigenvalue of M^-1/2 K M^-1/2 found by
-  Lanczos iteration (scipy eigsh) with K v from central differences of the internal force.
+  Lanczos iteration without a stored basis (:func:`lanczos_top_eigenpair`) with K v from
+  central differences of the internal force.
 
 ``time_step = "global"`` (the default) uses the safety factor times the global estimate, as
 Abaqus/Explicit does once its global estimator has settled (Abaqus Analysis User's Guide,
@@ -333,24 +334,106 @@ def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> fl
 
 
 LANCZOS_UP_TO = 100_000  # generalised coordinates; larger models: power iteration
+LANCZOS_MAX_ITERATIONS = 300  # three-term Lanczos steps before giving up (EigenNoConvergence)
 POWER_ITERATIONS = 40
 POWER_MARGIN = 1.03  # on the eigenvalue (1.5 % on omega): the Rayleigh quotient is a lower bound
 
 
-def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
-    """Largest eigenvalue and unit eigenvector of a symmetric operator: Lanczos (scipy eigsh,
-    24 basis vectors) up to LANCZOS_UP_TO unknowns; above, POWER_ITERATIONS power iterations
-    (two vectors of memory instead of 24) whose Rayleigh quotient, a lower bound, is raised by
-    POWER_MARGIN."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
+class EigenNoConvergence(RuntimeError):
+    """The Lanczos iteration of :func:`lanczos_top_eigenpair` did not converge."""
 
+
+def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
+    """Largest eigenvalue and unit eigenvector of a symmetric operator: Lanczos without a
+    stored basis (:func:`lanczos_top_eigenpair`, a few vectors of memory) up to LANCZOS_UP_TO
+    unknowns; above, POWER_ITERATIONS power iterations (fewer operator products) whose Rayleigh
+    quotient, a lower bound, is raised by POWER_MARGIN."""
     z = np.random.default_rng(seed).standard_normal(dim)
     if dim <= LANCZOS_UP_TO:
-        op = LinearOperator((dim, dim), dtype=float, matvec=matvec)
-        lam, vec = eigsh(op, k=1, which="LA", v0=z, tol=tol, ncv=min(dim - 1, 24))
-        return float(lam[0]), vec[:, 0]
+        return lanczos_top_eigenpair(matvec, z, tol)
     lam, z = power_iterations(matvec, z, POWER_ITERATIONS)
     return POWER_MARGIN * lam, z
+
+
+def _top_ritz_pair(alpha, beta):
+    """(largest eigenvalue, its unit eigenvector) of the tridiagonal matrix with diagonal
+    alpha and off-diagonal beta (LAPACK stemr through scipy.linalg.eigh_tridiagonal)."""
+    from scipy.linalg import eigh_tridiagonal
+
+    k = len(alpha)
+    if k == 1:
+        return float(alpha[0]), np.ones(1)
+    theta, s = eigh_tridiagonal(np.asarray(alpha), np.asarray(beta), select="i",
+                                select_range=(k - 1, k - 1))
+    return float(theta[0]), s[:, 0]
+
+
+def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_MAX_ITERATIONS):
+    """Largest eigenvalue theta and unit eigenvector of a symmetric operator by the Lanczos
+    three-term recurrence from z, without a stored basis and without reorthogonalisation.
+
+    Pass 1 runs beta_{j+1} q_{j+1} = A q_j - alpha_j q_j - beta_j q_{j-1} (Lanczos, J. Res.
+    Nat. Bur. Standards 45, 1950; Parlett, The Symmetric Eigenvalue Problem, Ch. 13), keeping
+    q_{j-1} and q_j only, and stops when the largest Ritz value theta of the tridiagonal T_j
+    has the residual estimate beta_{j+1} |s_j| <= tol |theta| (s the unit eigenvector of T_j:
+    ARPACK's test, which eigsh applied here before). Why this is sound without
+    reorthogonalisation: in floating point the basis loses orthogonality, but Paige's analysis
+    (Paige, PhD thesis, London 1971; J. Inst. Maths Applics 18, 1976; Linear Algebra Appl. 34,
+    1980; Parlett Ch. 13) shows that it is lost only along Ritz vectors that have converged,
+    that the extreme Ritz values still converge to the extreme eigenvalues (a converged one can
+    reappear as a "ghost" copy, which does not move the largest Ritz value), that every Ritz
+    value lies in the spectrum's interval up to a roundoff term of order eps ||A||, and that a
+    small beta_{j+1} |s_j| still puts theta that close to an eigenvalue of A. So theta is, as
+    eigsh's was, at most the largest eigenvalue (up to roundoff) and converged to the same
+    tolerance; the time step keeps its safety factor and re-checks on top.
+
+    Pass 2 reruns the recurrence from z with the stored alpha and beta and accumulates the
+    Ritz vector Q_j s (the second pass of Cullum and Willoughby, Lanczos Algorithms for Large
+    Symmetric Eigenvalue Computations, Vol. 1, 1985; Parlett Ch. 13), normalised since the
+    lost orthogonality can leave ||Q_j s|| slightly off 1. Memory: two basis vectors, the
+    operator's result and the Ritz vector, against eigsh's 24 basis vectors and three work
+    vectors; the price is the operator products of pass 1 done twice (the Euler column: 53
+    iterations, 106 stiffness products against eigsh's 62).
+
+    Raises EigenNoConvergence after ``max_iterations`` steps of pass 1.
+    """
+    dim = z.size
+    alpha, beta = [], []
+    q_prev = np.zeros(dim)
+    q = np.array(z, dtype=float)
+    q /= np.linalg.norm(q)
+    b = 0.0
+    theta, s = 0.0, np.ones(1)
+    for j in range(min(max_iterations, dim)):
+        w = matvec(q)
+        a = float(q @ w)
+        w -= a * q
+        w -= b * q_prev
+        alpha.append(a)
+        b = float(np.linalg.norm(w))
+        theta, s = _top_ritz_pair(alpha, beta)
+        if b * abs(s[-1]) <= tol * abs(theta) or b == 0.0 or j == dim - 1:
+            break
+        beta.append(b)
+        q_prev, q = q, w
+        q /= b
+    else:
+        raise EigenNoConvergence(f"Lanczos: no convergence in {max_iterations} iterations")
+    # pass 2: q_1 ... q_k again from the same start and coefficients, accumulating Q_k s
+    vec = s[0] * (np.asarray(z, dtype=float) / np.linalg.norm(z))
+    q_prev = np.zeros(dim)
+    q = np.array(z, dtype=float)
+    q /= np.linalg.norm(q)
+    for j in range(len(alpha) - 1):
+        w = matvec(q)
+        w -= alpha[j] * q
+        if j > 0:
+            w -= beta[j - 1] * q_prev
+        q_prev, q = q, w
+        q /= beta[j]
+        vec += s[j + 1] * q
+    vec /= np.linalg.norm(vec)
+    return theta, vec
 
 
 def power_iterations(matvec, z, iterations: int):
@@ -393,7 +476,7 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
 def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None,
                   tol: float = 1e-4, return_mode: bool = False, ws: Workspace | None = None):
     """omega_max of the linearised free model at (x, d) (default: the reference state): the
-    square root of the largest eigenvalue of M^-1/2 K M^-1/2 (Lanczos, scipy eigsh), K v by
+    square root of the largest eigenvalue of M^-1/2 K M^-1/2 (:func:`_top_eigenpair`), K v by
     central differences of the internal force. With return_mode, also the unit eigenvector
     (5n,) in mass-scaled generalised coordinates (a start vector for later checks)."""
     from .tangent import rotation_axes
@@ -499,15 +582,13 @@ def global_limit(mech: Mechanics, settings: ExplicitSettings, ws: Workspace | No
     """(limit, xi, omega_max, mode) of the global estimate (module doc) before the safety
     factor and the dynamic-relaxation factor; None when the eigensolver finds no positive
     omega_max or does not converge (then the wave-speed estimates govern)."""
-    from scipy.sparse.linalg import ArpackNoConvergence
-
     try:
         omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True, ws=ws)
         if not omega > 0.0:
             return None
         limit, xi = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads,
                                   ws=ws)
-    except ArpackNoConvergence:
+    except EigenNoConvergence:
         return None
     return limit, xi, omega, mode
 

@@ -148,7 +148,7 @@ def run_case(built: BuiltCase, out: Path, progress: bool = True, resume: bool = 
                   file=sys.stderr, flush=True)
         precompile_explicit(threads)
     solver = ExplicitSolver(built.model, built.conditions, built.settings)
-    preload_postprocessing()  # after the solver's set-up (its eigsh holds the GIL)
+    preload_postprocessing()  # after the solver's set-up (its eigensolver holds the GIL)
     requests = history_requests(case)
     columns = history_columns(requests)
     s = built.settings
