@@ -348,10 +348,11 @@ def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
     stored basis (:func:`lanczos_top_eigenpair`, a few vectors of memory) up to LANCZOS_UP_TO
     unknowns; above, POWER_ITERATIONS power iterations (fewer operator products) whose Rayleigh
     quotient, a lower bound, is raised by POWER_MARGIN."""
-    z = np.random.default_rng(seed).standard_normal(dim)
+    def start():
+        return np.random.default_rng(seed).standard_normal(dim)
     if dim <= LANCZOS_UP_TO:
-        return lanczos_top_eigenpair(matvec, z, tol)
-    lam, z = power_iterations(matvec, z, POWER_ITERATIONS)
+        return lanczos_top_eigenpair(matvec, start, tol)
+    lam, z = power_iterations(matvec, start(), POWER_ITERATIONS)
     return POWER_MARGIN * lam, z
 
 
@@ -368,9 +369,11 @@ def _top_ritz_pair(alpha, beta):
     return float(theta[0]), s[:, 0]
 
 
-def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_MAX_ITERATIONS):
+def lanczos_top_eigenpair(matvec, start, tol: float,
+                          max_iterations: int = LANCZOS_MAX_ITERATIONS):
     """Largest eigenvalue theta and unit eigenvector of a symmetric operator by the Lanczos
-    three-term recurrence from z, without a stored basis and without reorthogonalisation.
+    three-term recurrence from z = start(), without a stored basis and without
+    reorthogonalisation (start is called once per pass, so that z is not held between them).
 
     Pass 1 runs beta_{j+1} q_{j+1} = A q_j - alpha_j q_j - beta_j q_{j-1} (Lanczos, J. Res.
     Nat. Bur. Standards 45, 1950; Parlett, The Symmetric Eigenvalue Problem, Ch. 13), keeping
@@ -387,7 +390,7 @@ def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_M
     eigsh's was, at most the largest eigenvalue (up to roundoff) and converged to the same
     tolerance; the time step keeps its safety factor and re-checks on top.
 
-    Pass 2 reruns the recurrence from z with the stored alpha and beta and accumulates the
+    Pass 2 reruns the recurrence from start() with the stored alpha and beta and accumulates the
     Ritz vector Q_j s (the second pass of Cullum and Willoughby, Lanczos Algorithms for Large
     Symmetric Eigenvalue Computations, Vol. 1, 1985; Parlett Ch. 13), normalised since the
     lost orthogonality can leave ||Q_j s|| slightly off 1. Memory: two basis vectors, the
@@ -397,11 +400,11 @@ def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_M
 
     Raises EigenNoConvergence after ``max_iterations`` steps of pass 1.
     """
-    dim = z.size
     alpha, beta = [], []
-    q_prev = np.zeros(dim)
-    q = np.array(z, dtype=float)
+    q = np.array(start(), dtype=float)
     q /= np.linalg.norm(q)
+    dim = q.size
+    q_prev = np.zeros(dim)
     b = 0.0
     theta, s = 0.0, np.ones(1)
     for j in range(min(max_iterations, dim)):
@@ -420,10 +423,10 @@ def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_M
     else:
         raise EigenNoConvergence(f"Lanczos: no convergence in {max_iterations} iterations")
     # pass 2: q_1 ... q_k again from the same start and coefficients, accumulating Q_k s
-    vec = s[0] * (np.asarray(z, dtype=float) / np.linalg.norm(z))
-    q_prev = np.zeros(dim)
-    q = np.array(z, dtype=float)
+    q = np.array(start(), dtype=float)
     q /= np.linalg.norm(q)
+    vec = s[0] * q
+    q_prev = np.zeros(dim)
     for j in range(len(alpha) - 1):
         w = matvec(q)
         w -= alpha[j] * q
@@ -438,14 +441,17 @@ def lanczos_top_eigenpair(matvec, z, tol: float, max_iterations: int = LANCZOS_M
 
 def power_iterations(matvec, z, iterations: int):
     """(Rayleigh quotient of the last iterate, a lower bound on the largest eigenvalue, and the
-    unit next iterate) of a few power iterations of a symmetric operator from z."""
+    unit next iterate) of a few power iterations of a symmetric operator from z. The iterates
+    overwrite z (float64), which is returned: no second vector is held while matvec runs."""
     lam = 0.0
     for _ in range(iterations):
-        z = z / np.linalg.norm(z)
+        z /= np.linalg.norm(z)
         Kz = matvec(z)
         lam = float(z @ Kz)
-        z = Kz
-    return lam, z / np.linalg.norm(z)
+        z[:] = Kz
+        del Kz
+    z /= np.linalg.norm(z)
+    return lam, z
 
 
 def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=None):
@@ -527,12 +533,15 @@ def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0,
     ws = ws or Workspace.allocate(m.n, outputs=False)
     zk = np.asarray(mode, float).reshape(-1, 5)[:, :3].ravel()
     c_k = float(zk @ _viscous_product(mech, zk, ws, threads)) / float(np.sum(mode ** 2))
+    del zk  # the set-up's temporaries add to a run's peak memory: one vector at a time
     lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
                               1e-3)
     c_max = max(lam, 0.0)
     zc = np.zeros((m.n, 5))
     zc[:, :3] = vec.reshape(-1, 3)
-    zc = zc.ravel() / np.linalg.norm(zc)
+    del vec
+    zc = zc.ravel()
+    zc /= np.linalg.norm(zc)
     axes = rotation_axes(m, m.normals)
     om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
                                                       ws, threads)), 1e-300))
