@@ -26,7 +26,8 @@ class SurfaceGeometry:
     areas: (n,) mid-surface area represented by each particle
     tangents: (n, 3) preferred first tangent direction t1 (projected onto the tangent plane
         when the frame is built); None lets the model choose
-    cells: list of (meshio cell type, (m, k) int array) surface connectivity for output
+    cells: list of (meshio cell type, (m, k) int32 array) surface connectivity (output and
+        boundary term)
     sets: named particle sets (index arrays), e.g. a generator's edges
     spacing: (n,) characteristic particle spacing (used for the smoothing length)
     """
@@ -38,6 +39,12 @@ class SurfaceGeometry:
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
     spacing: np.ndarray | None = None
+
+    def __post_init__(self):
+        # 4-byte node indices (the model keeps the cells for the boundary term and the output:
+        # 16 bytes per particle less than int64 on a quad grid)
+        if len(self.positions) < 2 ** 31:
+            self.cells = [(t, np.asarray(c, dtype=np.int32)) for t, c in self.cells]
 
 
 def _grid_quads(n1: int, n2: int) -> np.ndarray:
