@@ -58,7 +58,7 @@ import numpy as np
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
 from .material import membrane_stiffness
-from .model import Model
+from .model import Model, symmetric_tensors
 
 ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
                 "damping_dissipation", "filter_dissipation", "kinetic_damping_removed",
@@ -164,7 +164,7 @@ class Workspace:
 def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
     """(n, 3) local membrane strains eps11 eps22 eps12 from grad x, for workspaces without
     strains: Eq. (17) E_ab = 1/2 (a_a . a_b - A_a . A_b), then Eq. (18) K^T E K."""
-    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - model.metric_ref)
+    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - symmetric_tensors(model.metric_ref))
     K = model.to_local
     loc = np.einsum("nai,nab,nbj->nij", K, E, K)
     return np.stack([loc[:, 0, 0], loc[:, 1, 1], loc[:, 0, 1]], axis=1)

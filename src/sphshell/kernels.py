@@ -199,11 +199,11 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         if keep_grad_d:
             _store_gradient(grad_d, a, d1x, d1y, d1z, d2x, d2y, d2z)
         e00, e11, e01 = membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z,
-                                        metric_ref[a, 0, 0], metric_ref[a, 1, 1],
-                                        metric_ref[a, 0, 1])
+                                        metric_ref[a, 0], metric_ref[a, 1],
+                                        metric_ref[a, 2])
         k00, k11, k01 = bending_strain(a1x, a1y, a1z, a2x, a2y, a2z, d1x, d1y, d1z,
-                                       d2x, d2y, d2z, curv_ref[a, 0, 0], curv_ref[a, 1, 1],
-                                       curv_ref[a, 0, 1])
+                                       d2x, d2y, d2z, curv_ref[a, 0], curv_ref[a, 1],
+                                       curv_ref[a, 2])
         c0, c1 = shear_strain(a1x, a1y, a1z, a2x, a2y, a2z, da0, da1, da2,
                               shear_ref[a, 0], shear_ref[a, 1])
         K00, K01, K10, K11 = K[a, 0, 0], K[a, 0, 1], K[a, 1, 0], K[a, 1, 1]

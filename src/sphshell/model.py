@@ -75,8 +75,8 @@ class Model:
     grad_weights: np.ndarray  # (npairs, 2) G_ab, Eq. (4)
     grad_weight_sums: np.ndarray  # (n, 2) sum_b G_ab
     to_local: np.ndarray  # (n, 2, 2) K = J^-1
-    metric_ref: np.ndarray  # (n, 2, 2) A_a . A_b
-    curvature_ref: np.ndarray  # (n, 2, 2) sym(A_a . D_b)
+    metric_ref: np.ndarray  # (n, 3) A_a . A_b, symmetric: components 11, 22, 12
+    curvature_ref: np.ndarray  # (n, 3) sym(A_a . D_b): components 11, 22, 12
     shear_ref: np.ndarray  # (n, 2) A_a . N
     basis_ref_inverse: np.ndarray  # (n, 3, 3) [A1 A2 N]^-1: pair coordinates (pair_coords)
     pair_kernel: np.ndarray  # (npairs,) W(|X_b - X_a|, h_ab) (reference)
@@ -472,6 +472,19 @@ def _with_quadratic_weights(X, frames, areas, h, nb: NeighbourList, G_linear):
     return G, quadratic
 
 
+def _symmetric_components(T: np.ndarray) -> np.ndarray:
+    """(n, 3) components 11, 22, 12 of symmetric (n, 2, 2) tensors (the kernels read no more)."""
+    return np.ascontiguousarray(np.stack([T[:, 0, 0], T[:, 1, 1], T[:, 0, 1]], axis=1))
+
+
+def symmetric_tensors(c: np.ndarray) -> np.ndarray:
+    """(n, 2, 2) symmetric tensors from their (n, 3) components 11, 22, 12."""
+    T = np.empty((len(c), 2, 2))
+    T[:, 0, 0], T[:, 1, 1] = c[:, 0], c[:, 1]
+    T[:, 0, 1] = T[:, 1, 0] = c[:, 2]
+    return T
+
+
 def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
                       cells=None, sets=None, source: str = "model",
@@ -534,9 +547,9 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         p = int(np.argmin(np.abs(np.linalg.det(J))))
         raise ModelError(f"{source}: degenerate reference tangent basis at particle {p}")
     K = np.linalg.inv(J)
-    metric = np.einsum("nka,nkb->nab", grad_X, grad_X)
+    metric = _symmetric_components(np.einsum("nka,nkb->nab", grad_X, grad_X))
     AD = np.einsum("nka,nkb->nab", grad_X, grad_N)
-    curv = 0.5 * (AD + np.transpose(AD, (0, 2, 1)))
+    curv = _symmetric_components(0.5 * (AD + np.transpose(AD, (0, 2, 1))))
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
     return Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing, nb,
