@@ -140,25 +140,50 @@ class Workspace:
     v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
     omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
     work: np.ndarray  # (n,) normal-filter work per particle
-    reaction_force: np.ndarray  # (n, 3)
-    reaction_moment: np.ndarray  # (n, 3)
+    reaction_force: np.ndarray  # (r, 3) support reactions, row reaction_rows[a] of particle a
+    reaction_moment: np.ndarray  # (r, 3)
+    reaction_rows: np.ndarray  # (n,) int32 row of each particle in the reactions, -1: none
     acc: np.ndarray  # energy accumulators
 
     @classmethod
-    def allocate(cls, n: int, outputs: bool = True) -> "Workspace":
+    def allocate(cls, n: int, outputs: bool = True, supported=None) -> "Workspace":
         """Zeroed arrays for n particles; outputs=False leaves grad_d, strains and resultants
-        empty."""
+        empty. ``supported`` (n,) bool: the particles that can have reactions (constrained),
+        which alone get rows of reaction_force and reaction_moment (the explicit solver: 48
+        bytes per free particle less); None: one row per particle, row a for particle a."""
         z = np.zeros
         m = n if outputs else 0
+        if supported is None:
+            rows = np.arange(n, dtype=np.int32)
+        else:
+            supported = np.asarray(supported, bool)
+            rows = np.where(supported, np.cumsum(supported) - 1, -1).astype(np.int32)
+        r = int(rows.max(initial=-1)) + 1
         return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((m, 8)),
                    z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z(n), z((n, 3)), z((n, 3)), z(6))
+                   z(n), z((r, 3)), z((r, 3)), rows, z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
                 self.energy, self.f_visc, self.e_hg, self.f_cons, self.tau,
                 self.v_new, self.omega_new, self.work,
-                self.reaction_force, self.reaction_moment, self.acc)
+                self.reaction_force, self.reaction_moment, self.reaction_rows, self.acc)
+
+    def _per_particle(self, rows_values, particles):
+        rows = self.reaction_rows if particles is None else \
+            self.reaction_rows[np.asarray(particles)]
+        out = np.zeros((len(rows), 3))
+        has = rows >= 0
+        out[has] = rows_values[rows[has]]
+        return out
+
+    def reaction_forces(self, particles=None) -> np.ndarray:
+        """(k, 3) support reaction forces on the particles (all n by default; 0 where free)."""
+        return self._per_particle(self.reaction_force, particles)
+
+    def reaction_moments(self, particles=None) -> np.ndarray:
+        """(k, 3) support reaction moments on the particles (all n by default; 0 where free)."""
+        return self._per_particle(self.reaction_moment, particles)
 
 
 def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
@@ -700,7 +725,10 @@ class ExplicitSolver:
                               settings.hourglass, settings.viscosity)
         self.threads = solver_threads(settings, model.n)
         self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
-        self.ws = Workspace.allocate(model.n, outputs=False)  # also the estimates' scratch
+        # the workspace, also the estimates' scratch, keeps reactions of constrained particles
+        b = self.boundary
+        supported = np.any(b.trans_mode != 0, axis=1) | (b.rot_mode != 0)
+        self.ws = Workspace.allocate(model.n, outputs=False, supported=supported)
         limit = None
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
         found = global_limit(self.mech, settings, self.ws) if global_estimate else None
@@ -740,7 +768,7 @@ class ExplicitSolver:
 
     def reaction(self, particles) -> np.ndarray:
         """Sum of the support reaction forces on a particle set."""
-        return self.ws.reaction_force[np.asarray(particles)].sum(axis=0)
+        return self.ws.reaction_forces(particles).sum(axis=0)
 
     def resultants(self) -> np.ndarray:
         """(n, 8) stress resultants N11 N22 N12 M11 M22 M12 T1 T2 (local frames) of the current

@@ -96,11 +96,11 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        b.trans_mode, b.pt_p, b.pt_c, b.pt_val, b.pt_amp, b.rot_mode, b.rot_p,
                        b.rot_axes, b.rot_naxes, b.rot_material, b.pr_p, b.pr_vec, b.pr_amp,
                        b.amp_kind, b.amp_ptr, b.amp_t, b.amp_v, ws.v_new, ws.omega_new,
-                       ws.reaction_force, ws.reaction_moment, np.empty((4, 3)),
-                       np.empty((3, 3)))
+                       ws.reaction_force, ws.reaction_moment, ws.reaction_rows,
+                       np.empty((4, 3)), np.empty((3, 3)))
     (kernels._energy_parallel, kernels._energy_serial)[k](
-        damping, mech.mass, mech.inertia, ws.reaction_force, ws.reaction_moment, ws.f_visc,
-        st.v, ws.v_new, st.omega, ws.omega_new)
+        damping, mech.mass, mech.inertia, ws.reaction_force, ws.reaction_moment,
+        ws.reaction_rows, ws.f_visc, st.v, ws.v_new, st.omega, ws.omega_new)
     kernels._update_configuration[k](dt, m.normals, st.x, st.v, st.omega, st.R, st.d)
     nb = m.neighbours
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,

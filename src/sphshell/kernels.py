@@ -773,17 +773,18 @@ _normal_filter = _variants(
 @njit(cache=True)
 def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
-               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel):
+               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row, basis, Rrel):
     """_apply_constraints with caller-provided scratch arrays basis (4, 3) and Rrel (3, 3)."""
     n = x.shape[0]
     for a in range(n):
+        ra = reac_row[a]  # the particle's row of reac_f, reac_m (-1: unconstrained)
         for k in range(3):
             if trans_mode[a, k] == 1:  # fixed
-                reac_f[a, k] = -mass[a] * v_new[a, k] / dt
+                reac_f[ra, k] = -mass[a] * v_new[a, k] / dt
                 v_new[a, k] = 0.0
         if rot_mode[a] == 2:  # all rotations fixed
             for k in range(3):
-                reac_m[a, k] = -inertia[a] * omega_new[a, k] / dt
+                reac_m[ra, k] = -inertia[a] * omega_new[a, k] / dt
                 omega_new[a, k] = 0.0
     for r in range(len(rot_p)):  # rotation about one or two axes fixed (rot_mode 1)
         a = rot_p[r]  # Gram-Schmidt on {d, e1, e2}
@@ -809,20 +810,21 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
                 basis[nb, 1] = e1 / ne
                 basis[nb, 2] = e2 / ne
                 nb += 1
+        ra = reac_row[a]
         for k in range(3):
-            reac_m[a, k] = 0.0
+            reac_m[ra, k] = 0.0
         for i in range(1, nb):
             w = (omega_new[a, 0] * basis[i, 0] + omega_new[a, 1] * basis[i, 1]
                  + omega_new[a, 2] * basis[i, 2])
             for k in range(3):
-                reac_m[a, k] -= inertia[a] * w * basis[i, k] / dt
+                reac_m[ra, k] -= inertia[a] * w * basis[i, k] / dt
                 omega_new[a, k] -= w * basis[i, k]
     for j in range(len(pt_p)):  # prescribed displacements
         a = pt_p[j]
         k = pt_c[j]
         target = X[a, k] + pt_val[j] * amplitude(amp_kind, amp_ptr, amp_t, amp_v, pt_amp[j], t_next)
         vc = (target - x[a, k]) / dt
-        reac_f[a, k] = mass[a] * (vc - v_new[a, k]) / dt
+        reac_f[reac_row[a], k] = mass[a] * (vc - v_new[a, k]) / dt
         v_new[a, k] = vc
     for j in range(len(pr_p)):  # prescribed rotations (total rotation vector, global axes)
         a = pr_p[j]
@@ -833,25 +835,29 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
             R[a, 2, 0], R[a, 0, 1], R[a, 1, 1], R[a, 2, 1], R[a, 0, 2], R[a, 1, 2], R[a, 2, 2])
         ph0, ph1, ph2 = rotation_vector(Rrel)
         for k, ph in enumerate((ph0, ph1, ph2)):
-            reac_m[a, k] = inertia[a] * (ph / dt - omega_new[a, k]) / dt
+            reac_m[reac_row[a], k] = inertia[a] * (ph / dt - omega_new[a, k]) / dt
             omega_new[a, k] = ph / dt
 
 
 @njit(cache=True)
 def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val,
                        pt_amp, rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec,
-                       pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m):
-    """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt."""
+                       pr_amp, amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m,
+                       reac_row):
+    """Supports and prescribed motions on v_{n+1/2}; reactions = M (v_constrained - v_free)/dt,
+    in row reac_row[a] of reac_f and reac_m for a constrained particle a."""
     _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
-               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, np.empty((4, 3)),
-               np.empty((3, 3)))
+               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row,
+               np.empty((4, 3)), np.empty((3, 3)))
 
 
-def _energy_loop(damping, mass, inertia, reac_f, reac_m, f_visc, v, v_new, omega, omega_new):
+def _energy_loop(damping, mass, inertia, reac_f, reac_m, reac_row, f_visc, v, v_new, omega,
+                 omega_new):
     """Energy rates of a step with v_n = (v_{n-1/2} + v_{n+1/2})/2 (exact for the kinetic
     energy): (support work, viscous dissipation, damping dissipation) per unit time and the
-    kinetic energy of v_{n+1/2}; then v, omega <- v_{n+1/2}, omega_{n+1/2} (the same pass)."""
+    kinetic energy of v_{n+1/2}; then v, omega <- v_{n+1/2}, omega_{n+1/2} (the same pass).
+    The reactions of particle a are row reac_row[a] of reac_f, reac_m (-1: none, no work)."""
     n = v.shape[0]
     w_ext = 0.0
     d_visc = 0.0
@@ -860,10 +866,12 @@ def _energy_loop(damping, mass, inertia, reac_f, reac_m, f_visc, v, v_new, omega
     for a in prange(n):
         ma = mass[a]
         ia = inertia[a]
+        r = reac_row[a]
         for k in range(3):
             vm = 0.5 * (v[a, k] + v_new[a, k])
             om = 0.5 * (omega[a, k] + omega_new[a, k])
-            w_ext += reac_f[a, k] * vm + reac_m[a, k] * om
+            if r >= 0:
+                w_ext += reac_f[r, k] * vm + reac_m[r, k] * om
             d_visc -= f_visc[a, k] * vm
             d_damp += damping * (ma * v[a, k] * vm + ia * omega[a, k] * om)
             ke += 0.5 * (ma * v_new[a, k] ** 2 + ia * omega_new[a, k] ** 2)
@@ -884,7 +892,7 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
                 rot_material, pr_p, pr_vec, pr_amp, ld_p, ld_vec, ld_amp, amp_kind, amp_ptr, amp_t,
                 amp_v,
                 grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
-                v_new, omega_new, work, reac_f, reac_m, acc):
+                v_new, omega_new, work, reac_f, reac_m, reac_row, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
@@ -908,14 +916,15 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
                 v_new[a, k] += dt * (load_scale[j] * ld_vec[j, k]) / mass[a]
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                    rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
-                   amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, basis, Rrel)
+                   amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row,
+                   basis, Rrel)
         w_loads = 0.0
         for j in range(len(ld_p)):  # work of the loads (before v is overwritten)
             a = ld_p[j]
             for k in range(3):
                 w_loads += load_scale[j] * ld_vec[j, k] * 0.5 * (v[a, k] + v_new[a, k])
-        w_ext, d_visc, d_damp, ke = _energy_pass(damping, mass, inertia, reac_f, reac_m, f_visc,
-                                                 v, v_new, omega, omega_new)
+        w_ext, d_visc, d_damp, ke = _energy_pass(damping, mass, inertia, reac_f, reac_m,
+                                                 reac_row, f_visc, v, v_new, omega, omega_new)
         acc[0] += dt * (w_ext + w_loads)
         acc[1] += dt * d_visc
         acc[2] += dt * d_damp

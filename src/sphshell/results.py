@@ -58,9 +58,9 @@ def evaluate_history(solver, requests, sets) -> list[float]:
         elif h.type == "rotation":
             values = rotation_vectors(st.R[p])
         elif h.type == "reaction":
-            values = ws.reaction_force[p]
+            values = ws.reaction_forces(p)
         else:
-            values = ws.reaction_moment[p]
+            values = ws.reaction_moments(p)
         row += _reduce(values, h)
     return [float(v) for v in row]
 
@@ -125,7 +125,7 @@ class FieldWriter:
             "normal": st.d.copy(), "N": res[:, 0:3].copy(),
             "M": res[:, 3:6].copy(), "T": res[:, 6:8].copy(),
             "von_mises_top": top, "von_mises_bottom": bottom,
-            "reaction_force": ws.reaction_force.copy(),
+            "reaction_force": ws.reaction_forces(),
         }
         name = f"fields/step_{len(self.entries):05d}.vtu"
         tmp = self.dir / (name + ".tmp.vtu")
