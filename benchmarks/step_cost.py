@@ -32,7 +32,8 @@ Peak memory: for each size from N = 2 500 on (unless --no-memory), a fresh Pytho
 imports the package, builds and steps a tiny plate (so that the compiled kernels are loaded),
 resets its peak resident set size (Linux: /proc/self/clear_refs, so that a transient of the
 warm-up, such as compiling a kernel whose cache is missing, does not count) and notes its
-resident set size, then builds the plate (geometry, model, solver) and runs a few steps on each
+resident set size, then builds the plate (geometry, model, solver; the geometry is released once
+the model is built, as :func:`sphshell.build.build_case` does) and runs a few steps on each
 thread count; the peak resident set size (VmHWM; getrusage where it cannot be reset) minus the
 noted one, divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000
 bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. The set-up is a run's: with the
@@ -100,7 +101,7 @@ def geometry(n: int, shape: str):
         g = cylindrical_panel(PANEL_RADIUS, SPACING * (n_axial - 1), angle, n_arc, n_axial,
                               axis="z")
         edge = g.sets["arc1"]
-        return g, g.sets["arc0"], edge, g.normals[edge[0]], n_arc
+        return g, g.sets["arc0"], edge, g.normals[edge[0]].copy(), n_arc
     raise ValueError(f"unknown shape {shape!r}, expected one of {SHAPES}")
 
 
@@ -109,6 +110,7 @@ def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = Fa
     nx, ny = GRIDS[n]
     g, clamped, loaded, direction, n_first = geometry(n, shape)
     model = model_from_geometry(g, THICKNESS, STEEL, source=f"{shape} {nx}x{ny}")
+    del g  # as in a run: build_case keeps the model, not the geometry
     load = -1e-3 * STEEL.E * THICKNESS ** 3 * ny * SPACING / (nx * SPACING) ** 2
     conditions = [Support(clamped, ("clamped",)),
                   Force(loaded, tuple(load * direction), ramp(1e-4), distributed=True)]

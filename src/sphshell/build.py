@@ -24,9 +24,11 @@ from .model import Model, ModelError, model_from_geometry
 
 @dataclass
 class BuiltCase:
+    """A case built for its run. The geometry is not kept: the model holds what the run needs
+    (its normals and tangents would be 48 bytes per particle more for the whole run)."""
+
     case: Case
     file: Path
-    geometry: geo.SurfaceGeometry
     model: Model
     sets: dict  # name -> particle indices
     conditions: list
@@ -362,5 +364,5 @@ def build_case(case: Case, file) -> BuiltCase:
         if h.mode == "particle" and h.set is not None and not 0 <= h.particle < len(sets[h.set]):
             raise CaseError(file, f"output.history[{i}].particle",
                             f"index out of range for set '{h.set}' ({len(sets[h.set])} particles)")
-    return BuiltCase(case, file, g, model, sets, conditions, build_settings(case),
+    return BuiltCase(case, file, model, sets, conditions, build_settings(case),
                      physical_warnings(case, model))
