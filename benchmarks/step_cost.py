@@ -65,7 +65,7 @@ import numba
 import numpy as np
 
 from sphshell.boundary import Force, Support, ramp
-from sphshell.explicit import ExplicitSettings, ExplicitSolver
+from sphshell.explicit import ExplicitSettings, ExplicitSolver, release_freed_memory
 from sphshell.geometry import cylindrical_panel, rectangular_plate
 from sphshell.material import ElasticMaterial
 from sphshell.model import model_from_geometry
@@ -125,6 +125,7 @@ def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = Fa
     v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
     v += 1.0 * rng.standard_normal(v.shape)
     v[clamped] = 0.0
+    release_freed_memory()  # the temporaries of this start, which a run does not make
     return solver
 
 
