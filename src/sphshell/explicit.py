@@ -483,10 +483,9 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
     ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`). Compiled perturbation and
-    accumulation (:func:`sphshell.kernels.perturbed_configuration`): besides the result, the
-    M^-1/2 factors are all it allocates (it runs while the solver's arrays are allocated, so
-    its temporaries add to a run's peak memory); the two perturbed (n, 3) configurations
-    overwrite ws.v_new and ws.omega_new."""
+    accumulation (:func:`sphshell.kernels.perturbed_configuration`): besides the result, two
+    (n, 3) configurations and the M^-1/2 factors are all it allocates (it runs while the
+    solver's arrays are allocated, so its temporaries add to a run's peak memory)."""
     m = mech.model
     zq = np.ascontiguousarray(z, dtype=float).reshape(-1, 5)
     w_t = 1.0 / np.sqrt(mech.mass)
@@ -495,9 +494,7 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     qr = float(np.max(np.abs(zq[:, 3:]).max(axis=1) * w_r))
     eps = min(1e-6 * float(np.max(m.spacing)) / max(qt, 1e-300), 1e-6 / max(qr, 1e-300))
     out = np.zeros((m.n, 5))
-    # the perturbed configurations in the workspace's half-step velocities, scratch outside a
-    # step (the step loop forms them first): two (n, 3) temporaries less in a run's set-up
-    xp, dp = ws.v_new, ws.omega_new
+    xp, dp = np.empty((m.n, 3)), np.empty((m.n, 3))
     for sgn in (1.0, -1.0):
         kernels.perturbed_configuration(x, d, zq, w_t, w_r, axes, sgn * eps, xp, dp)
         internal_forces(mech, xp, dp, ws=ws, threads=threads)
