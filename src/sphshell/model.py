@@ -360,46 +360,67 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     pairs = start + np.arange(int(counts.sum()), dtype=np.int64)
     a, b = np.repeat(need.astype(np.int64), counts), nb.idx[pairs].astype(np.int64)
     npv = len(pairs)
-    dX = X[b] - X[a]
-    xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)], axis=1)
-    mono = [xi[:, 0], xi[:, 1]]
     quad = np.zeros(npv, bool) if quadratic is None else np.asarray(quadratic, bool)[a]
-    if quad.any():  # the quadratic monomials for the owners with quadratic weights only
-        mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
-    nm = len(mono)
-    col = np.arange(npv)
-    rows, cols, vals = [], [], []
-    for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
-        for m, v in enumerate(mono):
-            keep = slice(None) if m < 2 else quad
-            rows.append(((a * 2 + i) * nm + m)[keep])
-            cols.append((2 * col + i)[keep])
-            vals.append((v / scale[a])[keep])
+    nm = 5 if quad.any() else 2  # the quadratic monomials for the owners with quadratic weights
     base = 2 * nm * n
-    for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
-        for k, tk in enumerate((t1, t2)):
-            rows.append(base + 2 * b + k)
-            cols.append(2 * col + i)
-            vals.append(areas[a] * np.einsum("pk,pk->p", tk[b], ti[a]) / areas[b])
-        rows.append(base + 2 * a + i)
-        cols.append(2 * col + i)
-        vals.append(-np.ones(npv))
-    rows = np.concatenate(rows)
-    mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly (no sort)
-    mask[rows] = True
-    used = np.flatnonzero(mask)
-    rows = (np.cumsum(mask) - 1)[rows]
-    del mask
-    C = sp.csr_matrix((np.concatenate(vals), (rows, np.concatenate(cols))),
-                      shape=(len(used), 2 * npv))
-    del rows, cols, vals, mono, xi  # the assembly lists: 3 x 10 entries per pair (peak memory)
+
+    def constraint_matrix(used=None):
+        """(C, used): the constraint rows (reproduction, integration) over the 2 npv weight
+        changes, the rows that occur numbered compactly (``used``: their full numbers, found
+        on the first call). Assembled into preallocated arrays, and called twice (for S and
+        for the update) so that neither C nor its assembly is held next to S's factors."""
+        dX = X[b] - X[a]
+        xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)],
+                      axis=1)
+        del dX
+        mono = [xi[:, 0], xi[:, 1]]
+        if nm > 2:
+            mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
+        nq = int(np.count_nonzero(quad))
+        size = 2 * (2 * npv + (nm - 2) * nq) + 6 * npv
+        rows = np.empty(size, np.int64)
+        cols = np.empty(size, np.int64)
+        vals = np.empty(size)
+        at = 0
+
+        def put(r, c, v):
+            nonlocal at
+            k = len(r)
+            rows[at:at + k], cols[at:at + k], vals[at:at + k] = r, c, v
+            at += k
+        col = np.arange(npv)
+        for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
+            for m, v in enumerate(mono):
+                keep = slice(None) if m < 2 else quad
+                put(((a * 2 + i) * nm + m)[keep], (2 * col + i)[keep], (v / scale[a])[keep])
+        del mono, xi
+        for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
+            for k, tk in enumerate((t1, t2)):
+                put(base + 2 * b + k, 2 * col + i,
+                    areas[a] * np.einsum("pk,pk->p", tk[b], ti[a]) / areas[b])
+            put(base + 2 * a + i, 2 * col + i, -np.ones(npv))
+        del col
+        if used is None:
+            mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly
+            mask[rows] = True
+            used = np.flatnonzero(mask)
+            del mask
+        compact = np.empty(base + 2 * n, np.int64)
+        compact[used] = np.arange(len(used))
+        rows = compact[rows]
+        del compact
+        C = sp.csr_matrix((vals, (rows, cols)), shape=(len(used), 2 * npv))
+        return C, used
+
+    C, used = constraint_matrix()
     target = np.zeros(len(used))
     integ = used >= base
     pb, kb = np.divmod(used[integ] - base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
-    w = np.repeat(cubic_spline_array(np.linalg.norm(dX, axis=1), 0.5 * (h[a] + h[b]))
+    w = np.repeat(cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
                   * areas[b], 2)
     S = (C @ sp.diags(w) @ C.T).tocsc()
+    del C  # assembled again for the update, after the factors are gone (peak memory)
     if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
         eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
         S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
@@ -415,6 +436,8 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         d = S.diagonal()
         lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
                          M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
+        del S
+    C, _ = constraint_matrix(used)
     Gn = np.array(G, dtype=float, copy=True)
     Gn[pairs] += (w * (C.T @ lam)).reshape(-1, 2)
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
