@@ -65,10 +65,10 @@ import numba
 import numpy as np
 
 from sphshell.boundary import Force, Support, ramp
-from sphshell.explicit import ExplicitSettings, ExplicitSolver, release_freed_memory
+from sphshell.explicit import ExplicitSettings, ExplicitSolver
 from sphshell.geometry import cylindrical_panel, rectangular_plate
 from sphshell.material import ElasticMaterial
-from sphshell.model import model_from_geometry
+from sphshell.model import model_from_geometry, release_freed_memory
 
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 

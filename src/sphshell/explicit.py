@@ -47,7 +47,6 @@ global limit is therefore divided by sqrt(2) (sqrt(2)/omega_max undamped).
 
 from __future__ import annotations
 
-import ctypes
 import math
 import time
 from dataclasses import dataclass, field
@@ -58,7 +57,7 @@ import numpy as np
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
 from .material import membrane_stiffness
-from .model import Model, symmetric_tensors
+from .model import Model, release_freed_memory, symmetric_tensors
 
 ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
                 "damping_dissipation", "filter_dissipation", "kinetic_damping_removed",
@@ -193,16 +192,6 @@ def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
     K = model.to_local
     loc = np.einsum("nai,nab,nbj->nij", K, E, K)
     return np.stack([loc[:, 0, 0], loc[:, 1, 1], loc[:, 0, 1]], axis=1)
-
-
-def release_freed_memory() -> None:
-    """Hand the heap memory that the set-up freed back to the operating system (glibc's
-    malloc_trim; nothing elsewhere), so that the time loop's resident set is its arrays and not
-    also the freed temporaries of the set-up (about 130 B per particle at N = 25 000)."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate

@@ -30,6 +30,7 @@ and the properties below recompute on demand.
 
 from __future__ import annotations
 
+import ctypes
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -299,6 +300,16 @@ def boundary_vectors(positions, normals, cells) -> np.ndarray:
     return B
 
 
+def release_freed_memory() -> None:
+    """Hand the heap memory that the set-up freed back to the operating system (glibc's
+    malloc_trim; nothing elsewhere), so that what is allocated next does not add to freed but
+    resident temporaries (the integration correction's factors; the solver's set-up)."""
+    try:
+        ctypes.CDLL(None).malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
+
+
 def _nearly_flat(h, grad_N) -> bool:
     """True where the integration constraint is well posed: max_a h_a |grad N|_a <= FLAT_LIMIT.
 
@@ -561,6 +572,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         del grad_X, grad_N, gsum  # formed again from the corrected weights (peak memory)
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
                                               boundary_vectors(X, Nrm, cells), quadratic)
+        release_freed_memory()  # the factorisation's freed heap, before what follows allocates
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
