@@ -29,10 +29,10 @@ second, microseconds per particle-step, the speedup (1-thread time / all-threads
 peak memory per particle.
 
 Peak memory: for each size from N = 2 500 on (unless --no-memory), a fresh Python process
-imports the package, builds and steps a tiny plate (so that the compiled kernels are loaded),
-resets its peak resident set size (Linux: /proc/self/clear_refs, so that a transient of the
-warm-up, such as compiling a kernel whose cache is missing, does not count) and notes its
-resident set size, then builds the plate (geometry, model, solver; the geometry is released once
+imports the package, builds (with the global time-step estimate) and steps a tiny plate, so
+that the compiled kernels and the modules of the set-up are loaded, resets its peak resident
+set size (Linux: /proc/self/clear_refs, so that a transient of the warm-up, such as compiling
+a kernel whose cache is missing, does not count) and notes its resident set size, then builds the plate (geometry, model, solver; the geometry is released once
 the model is built, as :func:`sphshell.build.build_case` does) and runs a few steps on each
 thread count; the peak resident set size (VmHWM; getrusage where it cannot be reset) minus the
 noted one, divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000
@@ -186,7 +186,9 @@ def available_bytes() -> float:
 
 def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     """In this (fresh) process: peak memory of building and stepping the N-particle model."""
-    warm = build(50, 1, shape)  # load the compiled kernels, allocate the thread pool
+    # load the compiled kernels (those of the time-step estimate too) and the modules the
+    # set-up imports, allocate the thread pool: a process's fixed cost, not a particle's
+    warm = build(50, 1, shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
