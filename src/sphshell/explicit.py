@@ -530,35 +530,48 @@ def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
     return out.ravel()
 
 
+def most_damped_mode(mech: Mechanics, *, threads: int | None = None,
+                     ws: Workspace | None = None) -> tuple[float, float]:
+    """(c_max, omega_c): the largest eigenvalue of M^-1/2 C M^-1/2 (C the linearised artificial
+    viscosity, :func:`_viscous_product`) and the Rayleigh frequency of its mode,
+    sqrt(z.K z / z.z) with the mode's translations z (:func:`stiffness_product`)."""
+    from .tangent import rotation_axes
+
+    m = mech.model
+    ws = ws or Workspace.allocate(m.n, outputs=False)
+    lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
+                              1e-3)
+    c_max = max(lam, 0.0)
+    zc = np.zeros((m.n, 5))
+    zc[:, :3] = vec.reshape(-1, 3)
+    del vec  # the set-up's temporaries add to a run's peak memory: one vector at a time
+    zc = zc.ravel()
+    zc /= np.linalg.norm(zc)
+    axes = rotation_axes(m, m.normals)
+    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
+                                                      ws, threads)), 1e-300))
+    return c_max, om_c
+
+
 def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0, *,
-                  threads: int | None = None, ws: Workspace | None = None
+                  threads: int | None = None, ws: Workspace | None = None, damped=None
                   ) -> tuple[float, float]:
     """(stable step, damping ratio of the governing mode) of central differences with the
     artificial viscosity and mass-proportional damping (module doc), from two modes: the
     stiffest one (omega_max, ``mode`` (5n,) from :func:`max_frequency`) with its own damping
-    rate, and the most damped one (c_max by Lanczos on M^-1/2 C M^-1/2) at its Rayleigh
-    frequency, whose viscosity acts on half of its pairs at a time (a pair is damped only
-    while it approaches)."""
-    from .tangent import rotation_axes
-
+    rate, and the most damped one (``damped`` = (c_max, omega_c) of
+    :func:`most_damped_mode`, computed if not given) at its Rayleigh frequency, whose
+    viscosity acts on half of its pairs at a time (a pair is damped only while it
+    approaches)."""
     m = mech.model
     if mech.viscosity <= 0.0 or m.n < 2:
         return damped_limit(omega_max, damping), damping / (2.0 * omega_max)
     ws = ws or Workspace.allocate(m.n, outputs=False)
     zk = np.asarray(mode, float).reshape(-1, 5)[:, :3].ravel()
     c_k = float(zk @ _viscous_product(mech, zk, ws, threads)) / float(np.sum(mode ** 2))
-    del zk  # the set-up's temporaries add to a run's peak memory: one vector at a time
-    lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
-                              1e-3)
-    c_max = max(lam, 0.0)
-    zc = np.zeros((m.n, 5))
-    zc[:, :3] = vec.reshape(-1, 3)
-    del vec
-    zc = zc.ravel()
-    zc /= np.linalg.norm(zc)
-    axes = rotation_axes(m, m.normals)
-    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
-                                                      ws, threads)), 1e-300))
+    del zk
+    c_max, om_c = damped if damped is not None else most_damped_mode(mech, threads=threads,
+                                                                        ws=ws)
     lim_k = damped_limit(omega_max, c_k + damping)
     lim_c = damped_limit(om_c, 0.5 * c_max + damping)
     if lim_k <= lim_c:
@@ -606,11 +619,14 @@ def global_limit(mech: Mechanics, settings: ExplicitSettings, ws: Workspace | No
     factor and the dynamic-relaxation factor; None when the eigensolver finds no positive
     omega_max or does not converge (then the wave-speed estimates govern)."""
     try:
+        # the most damped mode first, while the stiffest one is not yet held (peak memory)
+        damped = (most_damped_mode(mech, threads=settings.threads, ws=ws)
+                  if mech.viscosity > 0.0 and mech.model.n >= 2 else None)
         omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True, ws=ws)
         if not omega > 0.0:
             return None
         limit, xi = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads,
-                                  ws=ws)
+                                  ws=ws, damped=damped)
     except EigenNoConvergence:
         return None
     return limit, xi, omega, mode
