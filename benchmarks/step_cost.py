@@ -29,10 +29,11 @@ second, microseconds per particle-step, the speedup (1-thread time / all-threads
 peak memory per particle.
 
 Peak memory: for each size from N = 2 500 on (unless --no-memory), a fresh Python process
-imports the package, builds and steps a tiny plate (so that the compiled kernels are loaded),
-resets its peak resident set size (Linux: /proc/self/clear_refs, so that a transient of the
-warm-up, such as compiling a kernel whose cache is missing, does not count) and notes its
-resident set size, then builds the plate (geometry, model, solver) and runs a few steps on each
+imports the package, builds (with the global time-step estimate) and steps a tiny plate, so
+that the compiled kernels and the modules of the set-up are loaded, resets its peak resident
+set size (Linux: /proc/self/clear_refs, so that a transient of the warm-up, such as compiling
+a kernel whose cache is missing, does not count) and notes its resident set size, then builds the plate (geometry, model, solver; the geometry is released once
+the model is built, as :func:`sphshell.build.build_case` does) and runs a few steps on each
 thread count; the peak resident set size (VmHWM; getrusage where it cannot be reset) minus the
 noted one, divided by N, is the memory per particle of the whole set-up and run (1 kB = 1000
 bytes), shown next to the target of TARGET_BYTES_PER_PARTICLE. The set-up is a run's: with the
@@ -67,7 +68,7 @@ from sphshell.boundary import Force, Support, ramp
 from sphshell.explicit import ExplicitSettings, ExplicitSolver
 from sphshell.geometry import cylindrical_panel, rectangular_plate
 from sphshell.material import ElasticMaterial
-from sphshell.model import model_from_geometry
+from sphshell.model import model_from_geometry, release_freed_memory
 
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 
@@ -100,7 +101,7 @@ def geometry(n: int, shape: str):
         g = cylindrical_panel(PANEL_RADIUS, SPACING * (n_axial - 1), angle, n_arc, n_axial,
                               axis="z")
         edge = g.sets["arc1"]
-        return g, g.sets["arc0"], edge, g.normals[edge[0]], n_arc
+        return g, g.sets["arc0"], edge, g.normals[edge[0]].copy(), n_arc
     raise ValueError(f"unknown shape {shape!r}, expected one of {SHAPES}")
 
 
@@ -109,6 +110,7 @@ def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = Fa
     nx, ny = GRIDS[n]
     g, clamped, loaded, direction, n_first = geometry(n, shape)
     model = model_from_geometry(g, THICKNESS, STEEL, source=f"{shape} {nx}x{ny}")
+    del g  # as in a run: build_case keeps the model, not the geometry
     load = -1e-3 * STEEL.E * THICKNESS ** 3 * ny * SPACING / (nx * SPACING) ** 2
     conditions = [Support(clamped, ("clamped",)),
                   Force(loaded, tuple(load * direction), ramp(1e-4), distributed=True)]
@@ -123,6 +125,7 @@ def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = Fa
     v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
     v += 1.0 * rng.standard_normal(v.shape)
     v[clamped] = 0.0
+    release_freed_memory()  # the temporaries of this start, which a run does not make
     return solver
 
 
@@ -183,7 +186,9 @@ def available_bytes() -> float:
 
 def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     """In this (fresh) process: peak memory of building and stepping the N-particle model."""
-    warm = build(50, 1, shape)  # load the compiled kernels, allocate the thread pool
+    # load the compiled kernels (those of the time-step estimate too) and the modules the
+    # set-up imports, allocate the thread pool: a process's fixed cost, not a particle's
+    warm = build(50, 1, shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm

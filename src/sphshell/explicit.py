@@ -12,7 +12,8 @@ and both are reported:
   ("auto" makes omega_r <= 2 c_m / s, as is usual for explicit shells);
 * the global estimate 2 / omega_max of the linearised discrete model (free body, lumped
   masses and rotary inertias), omega_max^2 the largest eigenvalue of M^-1/2 K M^-1/2 found by
-  Lanczos iteration (scipy eigsh) with K v from central differences of the internal force.
+  Lanczos iteration without a stored basis (:func:`lanczos_top_eigenpair`) with K v from
+  central differences of the internal force.
 
 ``time_step = "global"`` (the default) uses the safety factor times the global estimate, as
 Abaqus/Explicit does once its global estimator has settled (Abaqus Analysis User's Guide,
@@ -46,7 +47,6 @@ global limit is therefore divided by sqrt(2) (sqrt(2)/omega_max undamped).
 
 from __future__ import annotations
 
-import ctypes
 import math
 import time
 from dataclasses import dataclass, field
@@ -57,7 +57,7 @@ import numpy as np
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
 from .material import membrane_stiffness
-from .model import Model
+from .model import Model, release_freed_memory, symmetric_tensors
 
 ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
                 "damping_dissipation", "filter_dissipation", "kinetic_damping_removed",
@@ -139,44 +139,59 @@ class Workspace:
     v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
     omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
     work: np.ndarray  # (n,) normal-filter work per particle
-    reaction_force: np.ndarray  # (n, 3)
-    reaction_moment: np.ndarray  # (n, 3)
+    reaction_force: np.ndarray  # (r, 3) support reactions, row reaction_rows[a] of particle a
+    reaction_moment: np.ndarray  # (r, 3)
+    reaction_rows: np.ndarray  # (n,) int32 row of each particle in the reactions, -1: none
     acc: np.ndarray  # energy accumulators
 
     @classmethod
-    def allocate(cls, n: int, outputs: bool = True) -> "Workspace":
+    def allocate(cls, n: int, outputs: bool = True, supported=None) -> "Workspace":
         """Zeroed arrays for n particles; outputs=False leaves grad_d, strains and resultants
-        empty."""
+        empty. ``supported`` (n,) bool: the particles that can have reactions (constrained),
+        which alone get rows of reaction_force and reaction_moment (the explicit solver: 48
+        bytes per free particle less); None: one row per particle, row a for particle a."""
         z = np.zeros
         m = n if outputs else 0
+        if supported is None:
+            rows = np.arange(n, dtype=np.int32)
+        else:
+            supported = np.asarray(supported, bool)
+            rows = np.where(supported, np.cumsum(supported) - 1, -1).astype(np.int32)
+        r = int(rows.max(initial=-1)) + 1
         return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((m, 8)),
                    z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z(n), z((n, 3)), z((n, 3)), z(6))
+                   z(n), z((r, 3)), z((r, 3)), rows, z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,
                 self.energy, self.f_visc, self.e_hg, self.f_cons, self.tau,
                 self.v_new, self.omega_new, self.work,
-                self.reaction_force, self.reaction_moment, self.acc)
+                self.reaction_force, self.reaction_moment, self.reaction_rows, self.acc)
+
+    def _per_particle(self, rows_values, particles):
+        rows = self.reaction_rows if particles is None else \
+            self.reaction_rows[np.asarray(particles)]
+        out = np.zeros((len(rows), 3))
+        has = rows >= 0
+        out[has] = rows_values[rows[has]]
+        return out
+
+    def reaction_forces(self, particles=None) -> np.ndarray:
+        """(k, 3) support reaction forces on the particles (all n by default; 0 where free)."""
+        return self._per_particle(self.reaction_force, particles)
+
+    def reaction_moments(self, particles=None) -> np.ndarray:
+        """(k, 3) support reaction moments on the particles (all n by default; 0 where free)."""
+        return self._per_particle(self.reaction_moment, particles)
 
 
 def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
     """(n, 3) local membrane strains eps11 eps22 eps12 from grad x, for workspaces without
     strains: Eq. (17) E_ab = 1/2 (a_a . a_b - A_a . A_b), then Eq. (18) K^T E K."""
-    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - model.metric_ref)
+    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - symmetric_tensors(model.metric_ref))
     K = model.to_local
     loc = np.einsum("nai,nab,nbj->nij", K, E, K)
     return np.stack([loc[:, 0, 0], loc[:, 1, 1], loc[:, 0, 1]], axis=1)
-
-
-def release_freed_memory() -> None:
-    """Hand the heap memory that the set-up freed back to the operating system (glibc's
-    malloc_trim; nothing elsewhere), so that the time loop's resident set is its arrays and not
-    also the freed temporaries of the set-up (about 130 B per particle at N = 25 000)."""
-    try:
-        ctypes.CDLL(None).malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate
@@ -333,36 +348,124 @@ def rotary_inertia_scale(model: Model, setting, mass_scaling: float = 1.0) -> fl
 
 
 LANCZOS_UP_TO = 100_000  # generalised coordinates; larger models: power iteration
+LANCZOS_MAX_ITERATIONS = 300  # three-term Lanczos steps before giving up (EigenNoConvergence)
 POWER_ITERATIONS = 40
 POWER_MARGIN = 1.03  # on the eigenvalue (1.5 % on omega): the Rayleigh quotient is a lower bound
 
 
-def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
-    """Largest eigenvalue and unit eigenvector of a symmetric operator: Lanczos (scipy eigsh,
-    24 basis vectors) up to LANCZOS_UP_TO unknowns; above, POWER_ITERATIONS power iterations
-    (two vectors of memory instead of 24) whose Rayleigh quotient, a lower bound, is raised by
-    POWER_MARGIN."""
-    from scipy.sparse.linalg import LinearOperator, eigsh
+class EigenNoConvergence(RuntimeError):
+    """The Lanczos iteration of :func:`lanczos_top_eigenpair` did not converge."""
 
-    z = np.random.default_rng(seed).standard_normal(dim)
+
+def _top_eigenpair(matvec, dim: int, seed: int, tol: float):
+    """Largest eigenvalue and unit eigenvector of a symmetric operator: Lanczos without a
+    stored basis (:func:`lanczos_top_eigenpair`, a few vectors of memory) up to LANCZOS_UP_TO
+    unknowns; above, POWER_ITERATIONS power iterations (fewer operator products) whose Rayleigh
+    quotient, a lower bound, is raised by POWER_MARGIN."""
+    def start():
+        return np.random.default_rng(seed).standard_normal(dim)
     if dim <= LANCZOS_UP_TO:
-        op = LinearOperator((dim, dim), dtype=float, matvec=matvec)
-        lam, vec = eigsh(op, k=1, which="LA", v0=z, tol=tol, ncv=min(dim - 1, 24))
-        return float(lam[0]), vec[:, 0]
-    lam, z = power_iterations(matvec, z, POWER_ITERATIONS)
+        return lanczos_top_eigenpair(matvec, start, tol)
+    lam, z = power_iterations(matvec, start(), POWER_ITERATIONS)
     return POWER_MARGIN * lam, z
+
+
+def _top_ritz_pair(alpha, beta):
+    """(largest eigenvalue, its unit eigenvector) of the tridiagonal matrix with diagonal
+    alpha and off-diagonal beta (LAPACK stemr through scipy.linalg.eigh_tridiagonal)."""
+    from scipy.linalg import eigh_tridiagonal
+
+    k = len(alpha)
+    if k == 1:
+        return float(alpha[0]), np.ones(1)
+    theta, s = eigh_tridiagonal(np.asarray(alpha), np.asarray(beta), select="i",
+                                select_range=(k - 1, k - 1))
+    return float(theta[0]), s[:, 0]
+
+
+def lanczos_top_eigenpair(matvec, start, tol: float,
+                          max_iterations: int = LANCZOS_MAX_ITERATIONS):
+    """Largest eigenvalue theta and unit eigenvector of a symmetric operator by the Lanczos
+    three-term recurrence from z = start(), without a stored basis and without
+    reorthogonalisation (start is called once per pass, so that z is not held between them).
+
+    Pass 1 runs beta_{j+1} q_{j+1} = A q_j - alpha_j q_j - beta_j q_{j-1} (Lanczos, J. Res.
+    Nat. Bur. Standards 45, 1950; Parlett, The Symmetric Eigenvalue Problem, Ch. 13), keeping
+    q_{j-1} and q_j only, and stops when the largest Ritz value theta of the tridiagonal T_j
+    has the residual estimate beta_{j+1} |s_j| <= tol |theta| (s the unit eigenvector of T_j:
+    ARPACK's test, which eigsh applied here before). Why this is sound without
+    reorthogonalisation: in floating point the basis loses orthogonality, but Paige's analysis
+    (Paige, PhD thesis, London 1971; J. Inst. Maths Applics 18, 1976; Linear Algebra Appl. 34,
+    1980; Parlett Ch. 13) shows that it is lost only along Ritz vectors that have converged,
+    that the extreme Ritz values still converge to the extreme eigenvalues (a converged one can
+    reappear as a "ghost" copy, which does not move the largest Ritz value), that every Ritz
+    value lies in the spectrum's interval up to a roundoff term of order eps ||A||, and that a
+    small beta_{j+1} |s_j| still puts theta that close to an eigenvalue of A. So theta is, as
+    eigsh's was, at most the largest eigenvalue (up to roundoff) and converged to the same
+    tolerance; the time step keeps its safety factor and re-checks on top.
+
+    Pass 2 reruns the recurrence from start() with the stored alpha and beta and accumulates the
+    Ritz vector Q_j s (the second pass of Cullum and Willoughby, Lanczos Algorithms for Large
+    Symmetric Eigenvalue Computations, Vol. 1, 1985; Parlett Ch. 13), normalised since the
+    lost orthogonality can leave ||Q_j s|| slightly off 1. Memory: two basis vectors, the
+    operator's result and the Ritz vector, against eigsh's 24 basis vectors and three work
+    vectors; the price is the operator products of pass 1 done twice (the Euler column: 53
+    iterations, 106 stiffness products against eigsh's 62).
+
+    Raises EigenNoConvergence after ``max_iterations`` steps of pass 1.
+    """
+    alpha, beta = [], []
+    q = np.array(start(), dtype=float)
+    q /= np.linalg.norm(q)
+    dim = q.size
+    q_prev = np.zeros(dim)
+    b = 0.0
+    theta, s = 0.0, np.ones(1)
+    for j in range(min(max_iterations, dim)):
+        w = matvec(q)
+        a = float(q @ w)
+        w -= a * q
+        w -= b * q_prev
+        alpha.append(a)
+        b = float(np.linalg.norm(w))
+        theta, s = _top_ritz_pair(alpha, beta)
+        if b * abs(s[-1]) <= tol * abs(theta) or b == 0.0 or j == dim - 1:
+            break
+        beta.append(b)
+        q_prev, q = q, w
+        q /= b
+    else:
+        raise EigenNoConvergence(f"Lanczos: no convergence in {max_iterations} iterations")
+    # pass 2: q_1 ... q_k again from the same start and coefficients, accumulating Q_k s
+    q = np.array(start(), dtype=float)
+    q /= np.linalg.norm(q)
+    vec = s[0] * q
+    q_prev = np.zeros(dim)
+    for j in range(len(alpha) - 1):
+        w = matvec(q)
+        w -= alpha[j] * q
+        if j > 0:
+            w -= beta[j - 1] * q_prev
+        q_prev, q = q, w
+        q /= beta[j]
+        vec += s[j + 1] * q
+    vec /= np.linalg.norm(vec)
+    return theta, vec
 
 
 def power_iterations(matvec, z, iterations: int):
     """(Rayleigh quotient of the last iterate, a lower bound on the largest eigenvalue, and the
-    unit next iterate) of a few power iterations of a symmetric operator from z."""
+    unit next iterate) of a few power iterations of a symmetric operator from z. The iterates
+    overwrite z (float64), which is returned: no second vector is held while matvec runs."""
     lam = 0.0
     for _ in range(iterations):
-        z = z / np.linalg.norm(z)
+        z /= np.linalg.norm(z)
         Kz = matvec(z)
         lam = float(z @ Kz)
-        z = Kz
-    return lam, z / np.linalg.norm(z)
+        z[:] = Kz
+        del Kz
+    z /= np.linalg.norm(z)
+    return lam, z
 
 
 def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=None):
@@ -393,7 +496,7 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
 def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None,
                   tol: float = 1e-4, return_mode: bool = False, ws: Workspace | None = None):
     """omega_max of the linearised free model at (x, d) (default: the reference state): the
-    square root of the largest eigenvalue of M^-1/2 K M^-1/2 (Lanczos, scipy eigsh), K v by
+    square root of the largest eigenvalue of M^-1/2 K M^-1/2 (:func:`_top_eigenpair`), K v by
     central differences of the internal force. With return_mode, also the unit eigenvector
     (5n,) in mass-scaled generalised coordinates (a start vector for later checks)."""
     from .tangent import rotation_axes
@@ -427,32 +530,48 @@ def _viscous_product(mech: Mechanics, z3, ws: Workspace, threads=None):
     return out.ravel()
 
 
+def most_damped_mode(mech: Mechanics, *, threads: int | None = None,
+                     ws: Workspace | None = None) -> tuple[float, float]:
+    """(c_max, omega_c): the largest eigenvalue of M^-1/2 C M^-1/2 (C the linearised artificial
+    viscosity, :func:`_viscous_product`) and the Rayleigh frequency of its mode,
+    sqrt(z.K z / z.z) with the mode's translations z (:func:`stiffness_product`)."""
+    from .tangent import rotation_axes
+
+    m = mech.model
+    ws = ws or Workspace.allocate(m.n, outputs=False)
+    lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
+                              1e-3)
+    c_max = max(lam, 0.0)
+    zc = np.zeros((m.n, 5))
+    zc[:, :3] = vec.reshape(-1, 3)
+    del vec  # the set-up's temporaries add to a run's peak memory: one vector at a time
+    zc = zc.ravel()
+    zc /= np.linalg.norm(zc)
+    axes = rotation_axes(m, m.normals)
+    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
+                                                      ws, threads)), 1e-300))
+    return c_max, om_c
+
+
 def viscous_limit(mech: Mechanics, omega_max: float, mode, damping: float = 0.0, *,
-                  threads: int | None = None, ws: Workspace | None = None
+                  threads: int | None = None, ws: Workspace | None = None, damped=None
                   ) -> tuple[float, float]:
     """(stable step, damping ratio of the governing mode) of central differences with the
     artificial viscosity and mass-proportional damping (module doc), from two modes: the
     stiffest one (omega_max, ``mode`` (5n,) from :func:`max_frequency`) with its own damping
-    rate, and the most damped one (c_max by Lanczos on M^-1/2 C M^-1/2) at its Rayleigh
-    frequency, whose viscosity acts on half of its pairs at a time (a pair is damped only
-    while it approaches)."""
-    from .tangent import rotation_axes
-
+    rate, and the most damped one (``damped`` = (c_max, omega_c) of
+    :func:`most_damped_mode`, computed if not given) at its Rayleigh frequency, whose
+    viscosity acts on half of its pairs at a time (a pair is damped only while it
+    approaches)."""
     m = mech.model
     if mech.viscosity <= 0.0 or m.n < 2:
         return damped_limit(omega_max, damping), damping / (2.0 * omega_max)
     ws = ws or Workspace.allocate(m.n, outputs=False)
     zk = np.asarray(mode, float).reshape(-1, 5)[:, :3].ravel()
     c_k = float(zk @ _viscous_product(mech, zk, ws, threads)) / float(np.sum(mode ** 2))
-    lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
-                              1e-3)
-    c_max = max(lam, 0.0)
-    zc = np.zeros((m.n, 5))
-    zc[:, :3] = vec.reshape(-1, 3)
-    zc = zc.ravel() / np.linalg.norm(zc)
-    axes = rotation_axes(m, m.normals)
-    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
-                                                      ws, threads)), 1e-300))
+    del zk
+    c_max, om_c = damped if damped is not None else most_damped_mode(mech, threads=threads,
+                                                                        ws=ws)
     lim_k = damped_limit(omega_max, c_k + damping)
     lim_c = damped_limit(om_c, 0.5 * c_max + damping)
     if lim_k <= lim_c:
@@ -499,15 +618,16 @@ def global_limit(mech: Mechanics, settings: ExplicitSettings, ws: Workspace | No
     """(limit, xi, omega_max, mode) of the global estimate (module doc) before the safety
     factor and the dynamic-relaxation factor; None when the eigensolver finds no positive
     omega_max or does not converge (then the wave-speed estimates govern)."""
-    from scipy.sparse.linalg import ArpackNoConvergence
-
     try:
+        # the most damped mode first, while the stiffest one is not yet held (peak memory)
+        damped = (most_damped_mode(mech, threads=settings.threads, ws=ws)
+                  if mech.viscosity > 0.0 and mech.model.n >= 2 else None)
         omega, mode = max_frequency(mech, threads=settings.threads, return_mode=True, ws=ws)
         if not omega > 0.0:
             return None
         limit, xi = viscous_limit(mech, omega, mode, settings.damping, threads=settings.threads,
-                                  ws=ws)
-    except ArpackNoConvergence:
+                                  ws=ws, damped=damped)
+    except EigenNoConvergence:
         return None
     return limit, xi, omega, mode
 
@@ -610,7 +730,10 @@ class ExplicitSolver:
                               settings.hourglass, settings.viscosity)
         self.threads = solver_threads(settings, model.n)
         self._mode = None  # dominant mode of M^-1/2 K M^-1/2, the start of the re-checks
-        self.ws = Workspace.allocate(model.n, outputs=False)  # also the estimates' scratch
+        # the workspace, also the estimates' scratch, keeps reactions of constrained particles
+        b = self.boundary
+        supported = np.any(b.trans_mode != 0, axis=1) | (b.rot_mode != 0)
+        self.ws = Workspace.allocate(model.n, outputs=False, supported=supported)
         limit = None
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
         found = global_limit(self.mech, settings, self.ws) if global_estimate else None
@@ -650,7 +773,7 @@ class ExplicitSolver:
 
     def reaction(self, particles) -> np.ndarray:
         """Sum of the support reaction forces on a particle set."""
-        return self.ws.reaction_force[np.asarray(particles)].sum(axis=0)
+        return self.ws.reaction_forces(particles).sum(axis=0)
 
     def resultants(self) -> np.ndarray:
         """(n, 8) stress resultants N11 N22 N12 M11 M22 M12 T1 T2 (local frames) of the current
