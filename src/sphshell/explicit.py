@@ -477,19 +477,22 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     solver's arrays are allocated, so its temporaries add to a run's peak memory)."""
     m = mech.model
     zq = np.ascontiguousarray(z, dtype=float).reshape(-1, 5)
-    w_t = 1.0 / np.sqrt(mech.mass)
-    w_r = 1.0 / np.sqrt(mech.inertia)
-    qt = float(np.max(np.abs(zq[:, :3]).max(axis=1) * w_t))  # largest translation, rotation
-    qr = float(np.max(np.abs(zq[:, 3:]).max(axis=1) * w_r))
+    w = 1.0 / np.sqrt(mech.mass)  # M^-1/2 (translations, then rotations), held only here
+    qt = float(np.max(np.abs(zq[:, :3]).max(axis=1) * w))  # largest translation, rotation
+    w = 1.0 / np.sqrt(mech.inertia)
+    qr = float(np.max(np.abs(zq[:, 3:]).max(axis=1) * w))
+    del w
     eps = min(1e-6 * float(np.max(m.spacing)) / max(qt, 1e-300), 1e-6 / max(qr, 1e-300))
     out = np.zeros((m.n, 5))
     xp, dp = np.empty((m.n, 3)), np.empty((m.n, 3))
     for sgn in (1.0, -1.0):
-        kernels.perturbed_configuration(x, d, zq, w_t, w_r, axes, sgn * eps, xp, dp)
+        kernels.perturbed_configuration(x, d, zq, mech.mass, mech.inertia, axes, sgn * eps, xp,
+                                        dp)
         internal_forces(mech, xp, dp, ws=ws, threads=threads)
         kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, -sgn, out)  # -dPi/dq
-    out[:, :3] *= (w_t / (2.0 * eps))[:, None]
-    out[:, 3:] *= (w_r / (2.0 * eps))[:, None]
+    del xp, dp
+    out[:, :3] *= (1.0 / np.sqrt(mech.mass) / (2.0 * eps))[:, None]
+    out[:, 3:] *= (1.0 / np.sqrt(mech.inertia) / (2.0 * eps))[:, None]
     return out.ravel()
 
 
@@ -738,7 +741,9 @@ class ExplicitSolver:
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
         found = global_limit(self.mech, settings, self.ws) if global_estimate else None
         if found is not None:
-            limit_dt, xi, omega, self._mode = found
+            limit_dt, xi, omega, mode = found
+            self._mode = mode.astype(np.float32)  # (see check_time_step)
+            del found, mode
             limit = (limit_dt, xi)
             self._limit_ratio = min(limit_dt * omega / 2.0, 1.0)
         self.time_step = critical_time_step(model, settings, self.mech, global_estimate,
@@ -814,8 +819,12 @@ class ExplicitSolver:
         if self._mode is None or self.time_step.estimate != "global":
             return False
         st = self.state
-        omega, self._mode = current_max_frequency(self.mech, st.x, st.d, st.R, self._mode,
-                                                  iterations, self.threads, ws=self.ws)
+        # the mode is only the start of the power iterations (all in double precision), so it
+        # is kept in single precision between re-checks: 20 B per particle for the whole run
+        omega, mode = current_max_frequency(self.mech, st.x, st.d, st.R,
+                                            self._mode.astype(np.float64), iterations,
+                                            self.threads, ws=self.ws)
+        self._mode = mode.astype(np.float32)
         self.refresh_forces()  # the workspace was the scratch: the step loop needs its forces
         limit = self.settings.safety_factor * self._limit_ratio * 2.0 / max(omega, 1e-300)
         if self.settings.dynamic_relaxation:

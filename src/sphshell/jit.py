@@ -108,9 +108,8 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     # and the products of the time-step estimate (explicit.stiffness_product)
     axes = rotation_axes(m, m.normals)
     z = np.zeros((m.n, 5))
-    w = np.ones(m.n)
-    kernels.perturbed_configuration(m.positions, m.normals, z, w, w, axes, dt, np.empty((m.n, 3)),
-                                    np.empty((m.n, 3)))
+    kernels.perturbed_configuration(m.positions, m.normals, z, mech.mass, mech.inertia, axes,
+                                    dt, np.empty((m.n, 3)), np.empty((m.n, 3)))
     kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, 1.0, z)
 
 

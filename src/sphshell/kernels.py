@@ -968,17 +968,18 @@ advance = _by_threads(_advance, "advance", _advance_py.__doc__)
 # products of the linearised model (time-step estimate): no temporaries of the model's size
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, nogil=True)
-def perturbed_configuration(x, d, z, w_t, w_r, axes, step, x_out, d_out):
+def perturbed_configuration(x, d, z, mass, inertia, axes, step, x_out, d_out):
     """The configuration q + step M^-1/2 z for a generalised vector z (n, 5) in mass-scaled
     coordinates: x_out = x + step w_t z_t, d_out = exp(theta) d with the rotation vector
     theta = step w_r (z_3 e_1 + z_4 e_2) about the axes e (n, 2, 3) (Eq. 25, Rodrigues).
-    w_t, w_r: M^-1/2 of the translations and of the rotations of each particle."""
+    w_t = 1 / sqrt(mass), w_r = 1 / sqrt(inertia): M^-1/2 of the translations and of the
+    rotations of each particle, formed here (two model-sized arrays fewer at set-up)."""
     n = x.shape[0]
     for a in range(n):
-        st = step * w_t[a]
+        st = step * (1.0 / math.sqrt(mass[a]))
         for k in range(3):
             x_out[a, k] = x[a, k] + st * z[a, k]
-        sr = step * w_r[a]
+        sr = step * (1.0 / math.sqrt(inertia[a]))
         t0 = sr * (z[a, 3] * axes[a, 0, 0] + z[a, 4] * axes[a, 1, 0])
         t1 = sr * (z[a, 3] * axes[a, 0, 1] + z[a, 4] * axes[a, 1, 1])
         t2 = sr * (z[a, 3] * axes[a, 0, 2] + z[a, 4] * axes[a, 1, 2])
