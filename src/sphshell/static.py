@@ -286,11 +286,14 @@ class OrderedFactors:
 _BLAS = []  # the process's ThreadpoolController, found once (finding it takes 1.6 ms)
 
 
-def blas_threads(threads: int):
-    """Context in which the BLAS runs on ``threads`` threads."""
+def one_blas_thread():
+    """Context in which the BLAS runs on one thread: OpenBLAS's threads spin-wait, and while
+    the other core was busy a two-thread band factorisation of the 9 x 93 arch took 2.9 s
+    instead of 0.02 s, of the hemisphere's tangent 7-11 s instead of 1.1 s (on a quiet machine:
+    0.61 s), measured."""
     if not _BLAS:
         _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=threads, user_api="blas")
+    return _BLAS[0].limit(limits=1, user_api="blas")
 
 
 class NotPositiveDefinite(np.linalg.LinAlgError):
@@ -343,16 +346,13 @@ class BandCholesky:
     positive definite K_FF (a failed factorisation raises NotPositiveDefinite), so it also
     tells that a state is stable without an eigenvalue computation. ``ab`` holds the lower
     band of K_FF[order][:, order] (ab[i - j, j] = K[i, j]) in Fortran order and is overwritten
-    by the factor. The BLAS runs on ``threads`` threads, by default one: OpenBLAS's threads
-    spin-wait, and while the other core was busy a two-thread factorisation of the 9 x 93 arch
-    took 2.9 s instead of 0.02 s, of the hemisphere's tangent 7-11 s instead of 1.1 s (on a
-    quiet machine: 0.61 s), measured."""
+    by the factor. The BLAS runs on one thread (:func:`one_blas_thread`)."""
 
     positive_definite = True
 
-    def __init__(self, ab: np.ndarray, order: np.ndarray, threads: int = 1):
-        self.order, self.threads = order, threads
-        with blas_threads(threads):
+    def __init__(self, ab: np.ndarray, order: np.ndarray):
+        self.order = order
+        with one_blas_thread():
             self.c, info = lapack.dpbtrf(ab, lower=1, overwrite_ab=1)
         if info > 0:
             raise NotPositiveDefinite(f"leading minor {info} of K_FF is not positive")
@@ -360,7 +360,7 @@ class BandCholesky:
             raise ValueError(f"dpbtrf: illegal argument {-info}")
 
     def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
-        with blas_threads(self.threads):
+        with one_blas_thread():
             x, info = lapack.dpbtrs(self.c, b, lower=1)
         if info != 0:
             raise ValueError(f"dpbtrs: illegal argument {-info}")
@@ -394,9 +394,9 @@ class BandLU:
 
     positive_definite = False  # (only formed where the Cholesky factorisation failed)
 
-    def __init__(self, ab: np.ndarray, b: int, order: np.ndarray, threads: int = 1):
-        self.order, self.b, self.threads = order, b, threads
-        with blas_threads(threads):
+    def __init__(self, ab: np.ndarray, b: int, order: np.ndarray):
+        self.order, self.b = order, b
+        with one_blas_thread():
             self.lu, self.piv, info = lapack.dgbtrf(ab, b, b, overwrite_ab=1)
         if info > 0:
             raise RuntimeError(f"K_FF is singular (zero pivot {info})")  # as splu does
@@ -404,7 +404,7 @@ class BandLU:
             raise ValueError(f"dgbtrf: illegal argument {-info}")
 
     def _solve_ordered(self, b: np.ndarray) -> np.ndarray:
-        with blas_threads(self.threads):
+        with one_blas_thread():
             x, info = lapack.dgbtrs(self.lu, self.b, self.b, b, self.piv)
         if info != 0:
             raise ValueError(f"dgbtrs: illegal argument {-info}")
@@ -707,23 +707,12 @@ class StaticSolver:
             q -= self._blocks.free_prescribed(self.K) @ self.u_hat[P]
         return q
 
-    def lowest_eigenvalue(self):
-        """The algebraically lowest of the three eigenvalues of K_FF nearest zero, and its mode
-        (shift-invert about 0, with the factors of K_FF that the next increment reuses). Just past
-        a bifurcation the critical eigenvalue is negative while the next one may be closer to
-        zero: the lowest, not the nearest, is the one whose mode starts the secondary branch."""
-        try:
-            lu = self._factor()
-        except RuntimeError:
-            return float("nan"), None  # singular tangent: no eigenvalue estimate
-        return self._lowest_of(lu)
-
     def stability(self):
-        """(lowest eigenvalue, mode) as lowest_eigenvalue, but (inf, None) where the factors of
-        K_FF show it positive definite (a band Cholesky exists, or the LU's pivots are all
-        positive): what the path-following loop needs is the sign of the lowest eigenvalue, and
-        its value only where it has changed sign (9 x 93 arch: 21 eigenvalue computations,
-        3.4 s of a 9.4 s run, none of them negative)."""
+        """(lowest eigenvalue, mode) of K_FF, or (inf, None) where its factors show it positive
+        definite (a band Cholesky exists, or the LU's pivots are all positive): what the
+        path-following loop needs is the sign of the lowest eigenvalue, and its value only where
+        it has changed sign (9 x 93 arch: 21 eigenvalue computations, 3.4 s of a 9.4 s run,
+        none of them negative). (nan, None) for a singular tangent."""
         try:
             lu = self._factor()
         except RuntimeError:
@@ -733,6 +722,10 @@ class StaticSolver:
         return self._lowest_of(lu)
 
     def _lowest_of(self, lu):
+        """The algebraically lowest of the three eigenvalues of K_FF nearest zero, and its mode
+        (shift-invert about 0 with the factors lu). Just past a bifurcation the critical
+        eigenvalue is negative while the next one may be closer to zero: the lowest, not the
+        nearest, is the one whose mode starts the secondary branch."""
         n = int(np.count_nonzero(self.free))
         if n < 3:
             return float("nan"), None
