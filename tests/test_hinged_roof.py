@@ -69,7 +69,9 @@ def test_static_arc_length_snaps_through(run_variant):
     """21 x 21 (spacing 2 t): the path rises to the limit load, falls (lambda decreasing, the
     centre still going in) to a minimum and rises again to the reference load; measured limit
     2135.6 N (-3.6 % of CalculiX) at 13.7 mm (CalculiX: 10.86 mm; the centre's own deflection
-    carries the particle's dimple under the point load), minimum 541 N (CalculiX 509 N)."""
+    carries the particle's dimple under the point load), sampled minimum 532.7 N (CalculiX
+    509 N; 540.5 N with the increments of plain modified Newton, which fell 0.6 mm from it;
+    the Anderson-accelerated increments put two within 0.3 mm of it, 532.7 and 532.8 N)."""
     summary, h = _snap_through(run_variant, 21)
     P, w = h["load"], h["centre_deflection"]
     limit = summary["limit_load"]["value"]
@@ -80,7 +82,7 @@ def test_static_arc_length_snaps_through(run_variant):
     assert np.all(np.diff(w[peak:low + 1]) > 0)  # no snap-back in the centre deflection
     ref = np.loadtxt(CALCULIX, delimiter=",", skiprows=1)
     minimum = ref[ref[:, 0] > 12.0, 1].min()  # CalculiX: 509.0 N (at 19.5 mm)
-    assert P[low] / minimum - 1 == pytest.approx(0.062, abs=0.005)  # measured (31 x 31: +0.7 %)
+    assert P[low] / minimum - 1 == pytest.approx(0.0466, abs=0.005)  # measured (31 x 31: +0.7 %)
     e = summary["energies"]
     assert abs(e["balance_error"]) < 5e-3 * e["external_work"]  # trapezoid between increments
 

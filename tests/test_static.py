@@ -330,7 +330,7 @@ def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
     that it is not positive definite."""
     import scipy.sparse as sp
     from sphshell.static import (BandCholesky, BandLU, NotPositiveDefinite, OrderedFactors,
-                                 band_layout, fill_reducing_order)
+                                 SubmatrixMaps, band_layout, fill_reducing_order)
     rng = np.random.default_rng(5)
     n = 80
     R = sp.random(n, n, density=0.05, random_state=rng)
@@ -352,7 +352,10 @@ def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
     Q = (P - sp.diags(np.full(n, low + 0.5 * (dense[1] - low)))).tocsc()
     with pytest.raises(NotPositiveDefinite):
         BandCholesky(_band_of(Q, order), order)
-    g = BandLU(_band_of(Q, order, general=True), b, order)
+    general = _band_of(Q, order, general=True)
+    # the solver forms the general band from the lower one, by symmetry
+    assert np.array_equal(SubmatrixMaps.general_band(_band_of(Q, order)), general)
+    g = BandLU(general, b, order)
     assert np.allclose(Q @ g.solve(rhs), rhs, atol=1e-9)
     vals, _ = g.eigenpairs_nearest_zero(2)
     dense_q = np.linalg.eigvalsh(Q.toarray())
@@ -363,6 +366,34 @@ def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
         False, None)  # None: the LU interchanged rows, its pivots do not tell
     ordering = fill_reducing_order(P)
     assert OrderedFactors(P[ordering][:, ordering].tocsc(), ordering).positive_definite
+
+
+def test_band_layout_lays_a_strip_out_along_its_length():
+    """A strip of 7 x 90 nodes (5 unknowns each, coupled within 4 spacings, numbered at
+    random): the spectral ordering of the nodes runs along the strip (its Fiedler vector), and
+    band_layout keeps each node's unknowns together and takes it, as it is narrower than
+    reverse Cuthill-McKee on the unknowns (measured: half-bandwidths 174 and 184; 144 in the
+    strip's row order)."""
+    import scipy.sparse as sp
+    from scipy.spatial import cKDTree
+    from sphshell.static import band_layout, half_bandwidth, spectral_order
+    rng = np.random.default_rng(3)
+    xy = np.array([(i, j) for i in range(90) for j in range(7)], float)[rng.permutation(630)]
+    pairs = cKDTree(xy).query_pairs(4.0, output_type="ndarray")
+    G = sp.coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(630, 630))
+    G = (G + G.T + sp.identity(630)).tocsr()
+    nodes = spectral_order(G)
+    along = xy[nodes, 0] if xy[nodes[0], 0] < xy[nodes[-1], 0] else xy[nodes[::-1], 0]
+    assert np.all(np.diff(along) >= -1.0)  # monotone along the strip, to one row
+    E = sp.kron(G, np.ones((5, 5))).tocsr()
+    groups = np.repeat(np.arange(630), 5)
+    order_rcm, b_rcm = band_layout(E)
+    order, b = band_layout(E, groups)
+    assert sorted(order) == list(range(5 * 630)) and b == half_bandwidth(E, order)
+    assert np.all(np.diff(groups[order].reshape(-1, 5), axis=1) == 0)  # unknowns together
+    assert (b, b_rcm) == (174, 184)
+    row_order = np.lexsort((np.arange(5 * 630), np.repeat(7 * xy[:, 0] + xy[:, 1], 5)))
+    assert half_bandwidth(E, row_order) == 144
 
 
 def test_arch_path_is_positive_definite_and_needs_no_eigenvalue_computation(monkeypatch):

@@ -16,7 +16,8 @@ amplitudes are ignored: a static analysis follows lambda, not time), so that
 Arc-length constraint on the whole displacement increment (free and prescribed DOFs, rotations
 weighted by a length L_c so that the norm is homogeneous): |du_F|^2 + dlambda^2 |u_hat_P|^2
 + psi^2 dlambda^2 |f_hat|^2 / k_ref^2 = ds^2 (psi = 1 only matters for force-driven cases).
-The root of Crisfield's quadratic is the one that keeps the path going forward.
+The root of Crisfield's quadratic is the one that keeps the path going forward. Modified
+Newton's corrections are Anderson-accelerated (Anderson 1965; Walker & Ni 2011).
 
 Step control. The arc length of the next increment follows the iteration count of the last
 one (ds sqrt(target / iterations), at most max_arc_factor ds0) and, so that peaks and knees of
@@ -60,8 +61,8 @@ from .boundary import BoundaryArrays, compile_boundary
 from .buckling import _gram_schmidt, reference_state
 from .explicit import Energies, Mechanics, State, Workspace, default_threads, internal_forces
 from .model import Model
-from .tangent import (apply_increment, generalized_forces_of, rotation_axes, scatter_entries,
-                      tangent_and_forces)
+from .tangent import (apply_increment, generalized_forces_of, lower_to_general_band,
+                      rotation_axes, scatter_entries, tangent_and_forces)
 
 
 @dataclass
@@ -77,7 +78,10 @@ class StaticSettings:
     #                             modified Newton)
     newton: str = "modified"  # "modified": keep the factorised tangent while the residual
     #                           falls fast enough (refactor_ratio), "full": refactor every iteration
-    refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1|
+    refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1| (with
+    #                              acceleration: on two iterations in a row)
+    acceleration: int = 4  # modified Newton: Anderson acceleration of the corrections with
+    #                        this many past iterates (0: plain modified Newton)
     force_tolerance: float = 1e-6  # |g| <= tol * max(|f_int|, |f_hat|) (or its roundoff floor)
     displacement_tolerance: float = 1e-8  # |du| <= tol * |Delta u|
     min_arc_fraction: float = 1e-4  # smallest ds relative to the first one before giving up
@@ -304,15 +308,66 @@ BAND_STORAGE_RATIO = 10.0  # band factors chosen while their storage n (b + 1) i
 #                            this many times the entries of K_FF
 
 
-def band_layout(pattern: sp.spmatrix) -> tuple[np.ndarray, int]:
-    """Reverse Cuthill-McKee ordering of a symmetric pattern (every stored entry) and the
-    half-bandwidth b of the reordered matrix."""
+SPECTRAL_MAX_NODES = 50_000  # largest graph whose spectral ordering band_layout tries
+
+
+def half_bandwidth(A: sp.csr_matrix, order: np.ndarray) -> int:
+    """Half-bandwidth of the symmetric pattern A in the ordering order (A[order][:, order])."""
+    if not A.nnz:
+        return 0
+    position = np.argsort(order)  # of each unknown in the new order
+    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    return int(np.max(np.abs(position[rows] - position[A.indices])))
+
+
+def spectral_order(graph: sp.spmatrix) -> np.ndarray | None:
+    """Nodes of a connected graph sorted by its Fiedler vector (the eigenvector of the second
+    smallest eigenvalue of the Laplacian D - A), which lays a strip out along its length
+    (Barnard, Pothen & Simon 1995, spectral envelope reduction); None where the eigensolver
+    fails. Shift-invert just below zero: the Laplacian is singular."""
+    A = sp.csr_matrix((np.ones(graph.nnz), graph.indices, graph.indptr), shape=graph.shape)
+    A.setdiag(0.0)
+    A.eliminate_zeros()
+    n = A.shape[0]
+    if n < 4:
+        return None
+    degree = np.asarray(A.sum(axis=1)).ravel()
+    L = (sp.diags(degree) - A).tocsc()
+    try:
+        vals, vecs = spla.eigsh(L, k=2, sigma=-1e-3 * max(float(degree.mean()), 1.0),
+                                which="LM")
+    except (RuntimeError, spla.ArpackNoConvergence):
+        return None
+    return np.argsort(vecs[:, int(np.argsort(vals)[1])], kind="stable")
+
+
+def band_layout(pattern: sp.spmatrix, groups: np.ndarray | None = None
+                ) -> tuple[np.ndarray, int]:
+    """A band-reducing ordering of a symmetric pattern (every stored entry) and the
+    half-bandwidth b of the reordered matrix: the narrower of reverse Cuthill-McKee on the
+    unknowns and the spectral ordering (:func:`spectral_order`) of the graph of their groups
+    (groups[i]: the particle of unknown i; its unknowns stay together). On the 13 x 139 arch's
+    K_FF: b = 497 by reverse Cuthill-McKee, 460 spectral (the band Cholesky costs n b^2; the
+    arch's own arc order would give 405: the Fiedler vector is flat near the strip's ends,
+    where its order mixes neighbouring rows)."""
     A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
                       shape=pattern.shape)
     order = reverse_cuthill_mckee(A, symmetric_mode=True)
-    position = np.argsort(order)  # of each unknown in the new order
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
-    return order, int(np.max(np.abs(position[rows] - position[A.indices]))) if A.nnz else 0
+    b = half_bandwidth(A, order)
+    if groups is not None and A.nnz:
+        rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+        _, groups = np.unique(groups, return_inverse=True)  # (particles with free unknowns)
+        m = int(groups.max()) + 1
+        if m <= SPECTRAL_MAX_NODES:
+            G = sp.csr_matrix((np.ones(A.nnz), (groups[rows], groups[A.indices])), shape=(m, m))
+            nodes = spectral_order(G)
+            if nodes is not None:
+                rank = np.argsort(nodes)
+                spectral = np.lexsort((np.arange(A.shape[0]), rank[groups]))
+                b_spectral = half_bandwidth(A, spectral)
+                if b_spectral < b:
+                    order, b = spectral, b_spectral
+    return order, b
 
 
 def band_is_cheaper(pattern: sp.spmatrix, b: int) -> bool:
@@ -451,10 +506,12 @@ class SubmatrixMaps:
         t = self._tag_ff.tocoo()
         position = np.argsort(order)  # K_FF[order][:, order][i, j] = K_FF[order[i], order[j]]
         row, col = position[t.row], position[t.col]
-        low = row >= col
-        target = (row[low] - col[low]) + col[low].astype(np.int64) * (b + 1)
+        # band column j from K's row order[j] (K is symmetric to roundoff, 2e-16 relative):
+        # the reads stream through one stored row, the writes through one band column
+        up = row <= col
+        target = (col[up] - row[up]) + row[up].astype(np.int64) * (b + 1)
         by_target = np.argsort(target)  # writes in memory order: 1.6x faster (13 x 139 arch)
-        self.band_source = t.data[low].astype(np.int64)[by_target] - 1
+        self.band_source = t.data[up].astype(np.int64)[by_target] - 1
         self.band_target = target[by_target]
         self.band_shape = (b + 1, t.shape[0])
 
@@ -474,9 +531,7 @@ class SubmatrixMaps:
         b rows for the fill), Fortran order; the upper band by symmetry, K[i, j] = K[j, i]."""
         b, n = ab.shape[0] - 1, ab.shape[1]
         g = np.zeros((3 * b + 1, n), order="F")
-        g[2 * b:] = ab  # diagonal and below
-        for k in range(1, b + 1):  # k-th superdiagonal: K[j - k, j] = K[j, j - k] = ab[k, j - k]
-            g[2 * b - k, k:] = ab[k, :n - k]
+        lower_to_general_band(ab, g)
         return g
 
     def _check(self, K):
@@ -497,6 +552,24 @@ class SubmatrixMaps:
         self._check(K)
         m, i, p, shape = self.fp
         return sp.csr_matrix((K.data[m], i, p), shape=shape)
+
+
+def anderson_step(iterates: list, corrections: list, weights: np.ndarray) -> np.ndarray:
+    """Anderson-accelerated correction of a fixed-point iteration x_k+1 = x_k + f(x_k)
+    (Anderson 1965; Walker & Ni 2011, Eq. 1.2 in the "type II" form): from the last m + 1
+    iterates x_j and their corrections f_j = f(x_j), the combination of the differences
+    dF = [f_j+1 - f_j] that best cancels f_k in the weighted norm, gamma = argmin
+    |W^1/2 (f_k - dF gamma)|, gives the step f_k - (dX + dF) gamma. On a linear problem it is
+    GMRES with the fixed point's preconditioner (Walker & Ni 2011, Sec. 2); here the
+    preconditioner is the factorised tangent of modified Newton."""
+    f = corrections[-1]
+    if len(iterates) < 2:
+        return f
+    dF = np.diff(np.stack(corrections, axis=1), axis=1)
+    dX = np.diff(np.stack(iterates, axis=1), axis=1)
+    sw = np.sqrt(weights)
+    gamma = np.linalg.lstsq(sw[:, None] * dF, sw * f, rcond=None)[0]
+    return f - (dX + dF) @ gamma
 
 
 def response_step(curve, tolerance: float, ds: float) -> float:
@@ -568,7 +641,7 @@ class StaticSolver:
         # tangents are factorised in band storage where that is cheaper (band_is_cheaper; 9 x 93
         # arch: 0.016 s against the sparse LU's 0.11 s), by Cholesky where positive definite
         K_ff = self._Kff()
-        band_order, b = band_layout(K_ff)
+        band_order, b = band_layout(K_ff, np.flatnonzero(self.free) // 5)
         self.use_band = band_is_cheaper(K_ff, b)
         if self.use_band:
             self._blocks.set_band(band_order, b)
@@ -926,8 +999,14 @@ class StaticSolver:
         Returns (converged, iterations, (Du, Dlambda)). The predictor uses the factorised tangent
         of the start state; corrections are Newton iterations which, with newton = "modified",
         keep that factorisation while the residual falls by at least refactor_ratio per
-        iteration (Crisfield 1981 uses modified Newton-Raphson throughout). At convergence the
+        iteration (Crisfield 1981 uses modified Newton-Raphson throughout), its corrections
+        Anderson-accelerated (:func:`anderson_step`, depth ``acceleration``). At convergence the
         tangent of the new state is formed (for the eigenvalue check and the next predictor).
+
+        Anderson acceleration, measured on the 13 x 139 arch: plain modified Newton converged
+        at 0.6-0.7 per iteration, with lambda's corrections alternating in sign, so that every
+        increment formed a second tangent (46 tangents for 19 increments); accelerated, the
+        residual falls by about 5 per iteration and 33 tangents serve 23 increments.
         """
         s = self.settings
         if modified is None:
@@ -967,13 +1046,19 @@ class StaticSolver:
         max_total = s.max_iterations * (5 if modified else 1)
         g_prev = math.inf
         refactor = not modified
+        depth = s.acceleration if modified else 0
+        slow = 0  # iterations in a row whose residual fell by less than refactor_ratio
+        iterates, corrections = [], []  # (Du, Dl) and their corrections, same factors
         for it in range(1, max_total + 1):
             g = self.residual()
             if not np.all(np.isfinite(g)):
                 return False, it, prev
             gnorm = float(np.max(np.abs(g))) if g.size else 0.0
-            if modified and it > 1 and gnorm > s.refactor_ratio * g_prev:
+            slow = slow + 1 if modified and it > 1 and gnorm > s.refactor_ratio * g_prev else 0
+            # (accelerated iterations need not decrease monotonically: one slow one is allowed)
+            if slow >= (2 if depth else 1):
                 refactor = True
+                slow = 0
             g_prev = gnorm
             fresh = False
             if refactor and (it > 1 or not modified):
@@ -987,6 +1072,7 @@ class StaticSolver:
                     return False, it, prev
                 factorisations += 1
                 fresh = True
+                iterates, corrections = [], []  # a new fixed-point map
                 if not fixed_lpf:
                     du_t = lu.solve(self._load_vector())
                 refactor = not modified
@@ -1010,6 +1096,14 @@ class StaticSolver:
                 dlam = roots[int(np.argmax(dots))]
             step = du_g + dlam * du_t
             stale = modified and not fresh
+            if depth:
+                iterates.append(np.append(Du, Dl))
+                corrections.append(np.append(step, dlam))
+                del iterates[:-depth - 1], corrections[:-depth - 1]
+                # lambda weighted as in the arc length, or (load control) by its displacement
+                wl = up if up > 0 else float(np.sum(w * du_t ** 2))
+                acc = anderson_step(iterates, corrections, np.append(w, wl))
+                step, dlam = acc[:-1], float(acc[-1])
             if stale:
                 st = self.state
                 before = (st.x.copy(), st.d.copy(), st.R.copy(), self.lpf, self.u_total.copy())

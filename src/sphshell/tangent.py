@@ -833,3 +833,16 @@ def scatter_entries(data, source, target, out):
     static solver's band of K_FF; targets ascending, so that the writes stream)."""
     for k in range(source.shape[0]):
         out[target[k]] = data[source[k]]
+
+
+@njit(cache=True, nogil=True)
+def lower_to_general_band(ab, g):
+    """A symmetric matrix's lower band, ab[i - j, j] = K[i, j] (b + 1 rows), into LAPACK's
+    general band storage for dgbtrf, g[2 b + i - j, j] = K[i, j] (3 b + 1 rows, the top b left
+    for the fill), the upper band by symmetry; both Fortran order, column by column."""
+    b, n = ab.shape[0] - 1, ab.shape[1]
+    for j in range(n):
+        for i in range(max(0, j - b), j):  # above the diagonal: K[i, j] = K[j, i]
+            g[2 * b + i - j, j] = ab[j - i, i]
+        for k in range(min(b + 1, n - j)):  # diagonal and below
+            g[2 * b + k, j] = ab[k, j]
