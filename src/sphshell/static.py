@@ -74,8 +74,11 @@ class StaticSettings:
     initial_increment: float = 0.02  # first increment of lambda
     max_increments: int = 400
     max_iterations: int = 12  # tangent factorisations per increment
-    target_iterations: int = 5  # iterations per increment the step control aims at (x 3 for
-    #                             modified Newton)
+    target_iterations: int = 5  # iterations per increment the step control aims at (full
+    #                             Newton)
+    target_iterations_modified: int = 21  # the same for modified Newton (15 before its
+    #                             Anderson acceleration: with it, 21 took 10-14 % less time on
+    #                             the 13 x 139 arch, the hinged roof and the column, measured)
     newton: str = "modified"  # "modified": keep the factorised tangent while the residual
     #                           falls fast enough (refactor_ratio), "full": refactor every iteration
     refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1| (with
@@ -932,7 +935,8 @@ class StaticSolver:
                     curve = [(0.0, float(response(self)))]  # the switch is a jump in y
             if self.lpf >= s.lpf_max - 1e-12 or (s.stop is not None and s.stop(self)):
                 break
-            target = s.target_iterations * (3 if s.newton == "modified" else 1)
+            target = (s.target_iterations_modified if s.newton == "modified"
+                      else s.target_iterations)
             ds = min(ds * math.sqrt(target / max(iters, 1)), s.max_arc_factor * ds0)
             ds = max(min(ds, response_step(curve, s.response_tolerance, ds)), min(ds, ds0 / 8.0))
             if checkpoint is not None:
