@@ -90,9 +90,10 @@ def test_static_arc_length_snaps_through(run_variant):
 @pytest.mark.slow
 def test_limit_load_converges_to_calculix(run_variant):
     """31 x 31: limit 2223.6 N, +0.34 % of CalculiX (41 x 41: 2222.6 N, +0.29 %); the sampled
-    minimum past it 512.7 N (+0.7 %; 41 x 41: 507.0 N)."""
+    minimum past it 506.4 N (-0.51 %; 41 x 41: 507.0 N; 512.7 N with the increments of plain
+    modified Newton: a sampled minimum is at or above the path's)."""
     summary, h = _snap_through(run_variant, 31)
     assert summary["limit_load"]["value"] / CALCULIX_LIMIT - 1 == pytest.approx(0.0034, abs=0.001)
     P = h["load"]
     peak = int(np.argmax(P[:len(P) // 2]))
-    assert P[peak:].min() / 509.04 - 1 == pytest.approx(0.007, abs=0.005)
+    assert P[peak:].min() / 509.04 - 1 == pytest.approx(-0.0051, abs=0.005)

@@ -76,9 +76,10 @@ class StaticSettings:
     max_iterations: int = 12  # tangent factorisations per increment
     target_iterations: int = 5  # iterations per increment the step control aims at (full
     #                             Newton)
-    target_iterations_modified: int = 21  # the same for modified Newton (15 before its
-    #                             Anderson acceleration: with it, 21 took 10-14 % less time on
-    #                             the 13 x 139 arch, the hinged roof and the column, measured)
+    target_iterations_modified: int = 15  # the same for modified Newton. (With Anderson
+    #                             acceleration, 21 took 10-14 % less time on the 13 x 139 arch,
+    #                             the hinged roof and the column, but its longer steps took the
+    #                             81 x 5 strip rolled up by arc length off the circle: 1.9 % of L)
     newton: str = "modified"  # "modified": keep the factorised tangent while the residual
     #                           falls fast enough (refactor_ratio), "full": refactor every iteration
     refactor_ratio: float = 0.5  # modified Newton: refactor when |g_k| > ratio |g_k-1| (with
@@ -483,13 +484,26 @@ class SubmatrixMaps:
     def __init__(self, K: sp.csr_matrix, free: np.ndarray, prescribed: np.ndarray):
         K = K.tocsr()
         self.indptr, self.indices = K.indptr.copy(), K.indices.copy()
-        tag = sp.csr_matrix((np.arange(1, K.nnz + 1, dtype=np.float64), K.indices, K.indptr),
-                            shape=K.shape)
-        self._tag_ff = tag[free][:, free]
+        rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+        self._tag_ff = self._tags(K, rows, free, free)
         self.ff = self._gather(self._tag_ff)
         self.ff_ordered = None
-        fp = tag[free][:, prescribed].tocsr()
+        fp = self._tags(K, rows, free, prescribed)
         self.fp = (fp.data.astype(np.int64) - 1, fp.indices, fp.indptr, fp.shape)
+
+    @staticmethod
+    def _tags(K, rows, row_mask, col_mask) -> sp.csr_matrix:
+        """K[row_mask][:, col_mask] (csr) whose entries are 1 + their positions in K.data: the
+        stored entries kept, in K's order (the masks keep the order of rows and columns); 5x
+        faster than scipy's fancy indexing on the 13 x 139 arch's 3.1 million entries."""
+        keep = np.flatnonzero(row_mask[rows] & col_mask[K.indices])
+        new_row = np.cumsum(row_mask) - 1
+        new_col = np.cumsum(col_mask) - 1
+        shape = (int(np.count_nonzero(row_mask)), int(np.count_nonzero(col_mask)))
+        indptr = np.zeros(shape[0] + 1, np.int64)
+        np.cumsum(np.bincount(new_row[rows[keep]], minlength=shape[0]), out=indptr[1:])
+        return sp.csr_matrix(((keep + 1).astype(np.float64), new_col[K.indices[keep]], indptr),
+                             shape=shape)
 
     @staticmethod
     def _gather(tag_ff):
