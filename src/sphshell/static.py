@@ -47,6 +47,7 @@ the state (branch switching).
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 
@@ -294,14 +295,28 @@ class OrderedFactors:
 _BLAS = []  # the process's ThreadpoolController, found once (finding it takes 1.6 ms)
 
 
+_ONE_BLAS_THREAD = [0]  # depth of nested one_blas_thread contexts
+
+
+@contextlib.contextmanager
 def one_blas_thread():
     """Context in which the BLAS runs on one thread: OpenBLAS's threads spin-wait, and while
     the other core was busy a two-thread band factorisation of the 9 x 93 arch took 2.9 s
     instead of 0.02 s, of the hemisphere's tangent 7-11 s instead of 1.1 s (on a quiet machine:
-    0.61 s), measured."""
+    0.61 s), measured. Nested contexts cost nothing (setting the limit and restoring it took
+    0.15 ms per factorisation or solve, 0.2 s of the 13 x 139 arch's static run): the solver's
+    run holds one."""
+    if _ONE_BLAS_THREAD[0]:
+        yield
+        return
     if not _BLAS:
         _BLAS.append(ThreadpoolController())
-    return _BLAS[0].limit(limits=1, user_api="blas")
+    with _BLAS[0].limit(limits=1, user_api="blas"):
+        _ONE_BLAS_THREAD[0] += 1
+        try:
+            yield
+        finally:
+            _ONE_BLAS_THREAD[0] -= 1
 
 
 class NotPositiveDefinite(np.linalg.LinAlgError):
@@ -315,12 +330,14 @@ BAND_STORAGE_RATIO = 10.0  # band factors chosen while their storage n (b + 1) i
 SPECTRAL_MAX_NODES = 50_000  # largest graph whose spectral ordering band_layout tries
 
 
-def half_bandwidth(A: sp.csr_matrix, order: np.ndarray) -> int:
-    """Half-bandwidth of the symmetric pattern A in the ordering order (A[order][:, order])."""
+def half_bandwidth(A: sp.csr_matrix, order: np.ndarray, rows: np.ndarray | None = None) -> int:
+    """Half-bandwidth of the symmetric pattern A in the ordering order (A[order][:, order]);
+    rows: the row of each stored entry, if known."""
     if not A.nnz:
         return 0
-    position = np.argsort(order)  # of each unknown in the new order
-    rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
+    position = np.argsort(order).astype(np.int32)  # of each unknown in the new order
+    if rows is None:
+        rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
     return int(np.max(np.abs(position[rows] - position[A.indices])))
 
 
@@ -357,18 +374,24 @@ def band_layout(pattern: sp.spmatrix, groups: np.ndarray | None = None
     A = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr),
                       shape=pattern.shape)
     order = reverse_cuthill_mckee(A, symmetric_mode=True)
-    b = half_bandwidth(A, order)
+    rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
+    b = half_bandwidth(A, order, rows)
     if groups is not None and A.nnz:
-        rows = np.repeat(np.arange(A.shape[0]), np.diff(A.indptr))
         _, groups = np.unique(groups, return_inverse=True)  # (particles with free unknowns)
         m = int(groups.max()) + 1
         if m <= SPECTRAL_MAX_NODES:
-            G = sp.csr_matrix((np.ones(A.nnz), (groups[rows], groups[A.indices])), shape=(m, m))
+            # the group graph from the entries between the first unknowns of groups (the
+            # unknowns of a particle share its couplings; one missed would only widen the band)
+            first = np.zeros(A.shape[0], bool)
+            first[np.unique(groups, return_index=True)[1]] = True
+            k = np.flatnonzero(first[rows] & first[A.indices])
+            G = sp.csr_matrix((np.ones(len(k)), (groups[rows[k]], groups[A.indices[k]])),
+                              shape=(m, m))
             nodes = spectral_order(G)
             if nodes is not None:
                 rank = np.argsort(nodes)
                 spectral = np.lexsort((np.arange(A.shape[0]), rank[groups]))
-                b_spectral = half_bandwidth(A, spectral)
+                b_spectral = half_bandwidth(A, spectral, rows)
                 if b_spectral < b:
                     order, b = spectral, b_spectral
     return order, b
@@ -837,6 +860,10 @@ class StaticSolver:
         """Follow the path to lpf_max. ``monitor(solver)`` sees every converged state;
         ``checkpoint(PathState)`` receives the loop's state after every converged increment;
         ``resume`` continues from such a state (the monitor is not called for it again)."""
+        with one_blas_thread():
+            return self._run(monitor, checkpoint, resume)
+
+    def _run(self, monitor, checkpoint, resume) -> StaticResult:
         s = self.settings
         response = s.response if s.response is not None else (lambda sv: sv.lpf)
         closing_in = 0  # step cuts towards the current zero crossing of the lowest eigenvalue
