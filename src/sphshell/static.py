@@ -506,7 +506,7 @@ class SubmatrixMaps:
 
     def __init__(self, K: sp.csr_matrix, free: np.ndarray, prescribed: np.ndarray):
         K = K.tocsr()
-        self.indptr, self.indices = K.indptr.copy(), K.indices.copy()
+        self.indptr, self.indices = K.indptr.copy(), K.indices  # (tangents share indices)
         rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
         self._tag_ff = self._tags(K, rows, free, free)
         self.ff = self._gather(self._tag_ff)
@@ -575,6 +575,8 @@ class SubmatrixMaps:
         return g
 
     def _check(self, K):
+        if K.indices is self.indices and K.indptr.shape == self.indptr.shape:
+            return  # the tangents of a model share their index array (tangent._indices_buffer)
         if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
             raise ValueError("tangent sparsity pattern changed")
 

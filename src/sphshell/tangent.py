@@ -726,7 +726,7 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     np.cumsum(rowlen, out=indptr[1:])
     nnz = int(indptr[-1])
     itype = np.int32 if nnz < 2 ** 31 - 1 and 5 * n < 2 ** 31 - 1 else np.int64
-    indices = np.empty(nnz, itype)
+    indices = _indices_buffer(m, indptr, itype)
     data = np.empty(nnz)
     _fill(nch, nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, H, Tv, Gd, hg, Hyd,
           Hyo, Y, rptr2, rcol2, rptr3, rcol3, indptr, indices, data)
@@ -735,6 +735,26 @@ def _tangent_and_forces(mech: Mechanics, x, d, frames_now, ws=None):
     if anisotropic:
         K = _with_normal_rank_one(m, K, khg, g, mode, x, coef, e, mm, Tv)
     return K, f, axes
+
+
+_INDICES: dict = {}
+
+
+def _indices_buffer(m, indptr, itype) -> np.ndarray:
+    """The column-index array the fill writes, reused from the model's last tangent of the
+    same row lengths (the fill writes the same indices again): successive tangents share it, so
+    that a consumer can tell the pattern unchanged by identity instead of comparing 3 million
+    entries (2 ms per tangent of the 13 x 139 arch), and no 12 MB array is allocated."""
+    key = id(m)
+    hit = _INDICES.get(key)
+    if (hit is not None and hit[0] is m.neighbours and hit[2].dtype == itype
+            and np.array_equal(hit[1], indptr)):
+        return hit[2]
+    if len(_INDICES) >= 8:
+        _INDICES.clear()
+    buf = np.empty(int(indptr[-1]), itype)
+    _INDICES[key] = (m.neighbours, indptr.copy(), buf)
+    return buf
 
 
 def _shear_ratio(m) -> float:
