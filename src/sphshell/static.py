@@ -62,8 +62,8 @@ from .boundary import BoundaryArrays, compile_boundary
 from .buckling import _gram_schmidt, reference_state
 from .explicit import Energies, Mechanics, State, Workspace, default_threads, internal_forces
 from .model import Model
-from .tangent import (apply_increment, generalized_forces_of, lower_to_general_band,
-                      rotation_axes, scatter_entries, tangent_and_forces)
+from .tangent import (apply_increment, band_gather_map, generalized_forces_of,
+                      lower_to_general_band, rotation_axes, scatter_entries, tangent_and_forces)
 
 
 @dataclass
@@ -200,9 +200,10 @@ def check_supported(K_ff: sp.spmatrix, free: np.ndarray, n: int, factorize_shift
     :func:`fill_reducing_order`), or None where the factorisation failed."""
     diag = float(np.max(np.abs(K_ff.diagonal()))) or 1.0
     sigma = -1e-6 * diag
-    K = K_ff.tocsc()
+    K = K_ff  # (eigsh with OPinv applies only OPinv: K's format does not matter)
     if factorize_shifted is None:
         def factorize_shifted(sigma):
+            K = K_ff.tocsc()
             shifted = K.copy()  # K - sigma I with the pattern of K, stored zeros included (a
             shifted.setdiag(K.diagonal() - sigma)  # sparse difference would drop them, and
             return factorize(shifted)  # the ordering too)
@@ -507,12 +508,19 @@ class SubmatrixMaps:
     def __init__(self, K: sp.csr_matrix, free: np.ndarray, prescribed: np.ndarray):
         K = K.tocsr()
         self.indptr, self.indices = K.indptr.copy(), K.indices  # (tangents share indices)
-        rows = np.repeat(np.arange(K.shape[0]), np.diff(K.indptr))
+        rows = np.repeat(np.arange(K.shape[0], dtype=np.int32), np.diff(K.indptr))
+        self._free = free
         self._tag_ff = self._tags(K, rows, free, free)
-        self.ff = self._gather(self._tag_ff)
+        self._ff = None  # K_FF's csc gather, formed when first needed (sparse LU, checks)
         self.ff_ordered = None
         fp = self._tags(K, rows, free, prescribed)
         self.fp = (fp.data.astype(np.int64) - 1, fp.indices, fp.indptr, fp.shape)
+
+    @property
+    def ff(self):
+        if self._ff is None:
+            self._ff = self._gather(self._tag_ff)
+        return self._ff
 
     @staticmethod
     def _tags(K, rows, row_mask, col_mask) -> sp.csr_matrix:
@@ -543,17 +551,19 @@ class SubmatrixMaps:
         """Also gather the lower band of K_FF[order][:, order] (half-bandwidth b) into LAPACK
         band storage: ab[i - j, j] = K[i, j], (b + 1) x n in Fortran order."""
         self.band_order, self.band = order, b
-        t = self._tag_ff.tocoo()
+        free = np.flatnonzero(self._free)
+        free_index = np.full(self._free.shape[0], -1, np.int64)
+        free_index[free] = np.arange(free.shape[0])
         position = np.argsort(order)  # K_FF[order][:, order][i, j] = K_FF[order[i], order[j]]
-        row, col = position[t.row], position[t.col]
-        # band column j from K's row order[j] (K is symmetric to roundoff, 2e-16 relative):
-        # the reads stream through one stored row, the writes through one band column
-        up = row <= col
-        target = (col[up] - row[up]) + row[up].astype(np.int64) * (b + 1)
-        by_target = np.argsort(target)  # writes in memory order: 1.6x faster (13 x 139 arch)
-        self.band_source = t.data[up].astype(np.int64)[by_target] - 1
-        self.band_target = target[by_target]
-        self.band_shape = (b + 1, t.shape[0])
+        # band column p from K's row of the unknown order[p] (K is symmetric to roundoff, 2e-16
+        # relative): the reads stream through one stored row, the writes through one band column
+        # (in memory order: 1.6x faster than in K's order, 13 x 139 arch)
+        nnz = self._tag_ff.nnz
+        source, target = np.empty(nnz, np.int64), np.empty(nnz, np.int64)
+        z = band_gather_map(self.indptr, self.indices, free_index, position, free[order], b,
+                            source, target)
+        self.band_source, self.band_target = source[:z].copy(), target[:z].copy()
+        self.band_shape = (b + 1, free.shape[0])
 
     def free_free_band(self, K, sigma: float = 0.0) -> np.ndarray:
         """The lower band of K_FF - sigma I (see set_band)."""
@@ -579,6 +589,14 @@ class SubmatrixMaps:
             return  # the tangents of a model share their index array (tangent._indices_buffer)
         if K.indptr.shape != self.indptr.shape or not np.array_equal(K.indices, self.indices):
             raise ValueError("tangent sparsity pattern changed")
+
+    def free_free_csr(self, K) -> sp.csr_matrix:
+        """K_FF in csr (its rows in K's order): enough where a pattern or the transpose of a
+        symmetric K_FF will do, without the csc gather."""
+        self._check(K)
+        t = self._tag_ff
+        return sp.csr_matrix((K.data[t.data.astype(np.int64) - 1], t.indices, t.indptr),
+                             shape=t.shape)
 
     def free_free(self, K) -> sp.csc_matrix:
         self._check(K)
@@ -682,13 +700,14 @@ class StaticSolver:
         self._blocks = SubmatrixMaps(self.K, self.free, self.prescribed)
         # tangents are factorised in band storage where that is cheaper (band_is_cheaper; 9 x 93
         # arch: 0.016 s against the sparse LU's 0.11 s), by Cholesky where positive definite
-        K_ff = self._Kff()
+        K_ff = self._blocks.free_free_csr(self.K)  # (a pattern and a shape will do here)
         band_order, b = band_layout(K_ff, np.flatnonzero(self.free) // 5)
         self.use_band = band_is_cheaper(K_ff, b)
         if self.use_band:
             self._blocks.set_band(band_order, b)
             check_supported(K_ff, self.free, n, self._band_factors)
         else:
+            K_ff = self._Kff()
             lu = check_supported(K_ff, self.free, n)  # its factorisation's ordering
             self._blocks.set_ordering(fill_reducing_order(K_ff) if lu is None
                                       else np.argsort(lu.perm_c))

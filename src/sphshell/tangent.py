@@ -866,3 +866,25 @@ def lower_to_general_band(ab, g):
             g[2 * b + i - j, j] = ab[j - i, i]
         for k in range(min(b + 1, n - j)):  # diagonal and below
             g[2 * b + k, j] = ab[k, j]
+
+
+@njit(cache=True, nogil=True)
+def band_gather_map(indptr, indices, free_index, position, rows_in_order, b, source, target):
+    """Where the static solver's band of K_FF takes its entries from: for band column p (the
+    free unknown at position p of the band ordering, K's row rows_in_order[p]) and each stored
+    entry k of that row whose column is a free unknown at position q >= p, source = k (in
+    K.data) and target = (q - p) + p (b + 1) (in the Fortran-ordered lower band, K symmetric).
+    Columns in order, the reads stream through one row, the writes stay within one band column.
+    free_index: the free index of each of K's columns, -1 where prescribed. Returns the count."""
+    z = 0
+    for p in range(rows_in_order.shape[0]):
+        r = rows_in_order[p]
+        for k in range(indptr[r], indptr[r + 1]):
+            j = free_index[indices[k]]
+            if j >= 0:
+                q = position[j]
+                if q >= p:
+                    source[z] = k
+                    target[z] = (q - p) + p * (b + 1)
+                    z += 1
+    return z
