@@ -40,7 +40,7 @@ import scipy.sparse.linalg as spla
 from .geometry import SurfaceGeometry
 from .kernel import cubic_spline_array, cubic_spline_derivative_array
 from .material import ElasticMaterial
-from .neighbours import NeighbourList, find_neighbours
+from .neighbours import INDEX, NeighbourList, find_neighbours
 
 DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
@@ -197,6 +197,8 @@ def corrected_gradient_weights(positions, frames, areas, h, nb: NeighbourList):
     Returns (G, eigmin): G (npairs, 2) and the smallest eigenvalue of the correction matrix
     A_a = sum_b (xi_b - xi_a) (x) grad phi_ab of each particle (Eq. 5). Computed block by
     block of pairs (:meth:`NeighbourList.blocks`), the kernel terms once for A, once for G.
+    frames: (n, 3, 3) or (n, 2, 3), rows t1, t2 (and n) of :func:`local_frames`; only t1 and
+    t2 are read (also by the quadratic weights and the integration correction).
     """
     def terms(a, b):
         dX = positions[b] - positions[a]
@@ -367,19 +369,27 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     # active owners: the particles needing a correction (the others keep their weights); their
     # pairs are the whole lists ptr[a]:ptr[a+1]
     counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
-    start = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
-    pairs = start + np.arange(int(counts.sum()), dtype=np.int64)
-    a, b = np.repeat(need.astype(np.int64), counts), nb.idx[pairs].astype(np.int64)
+    pairs = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
+    pairs += np.arange(len(pairs), dtype=np.int64)
+    # pairs, owners and neighbours as int32 (pair and particle numbers fit: the neighbour
+    # lists' int32 indices), which they are held as through the factorisation: 12 B per
+    # active pair less (plate 250 x 100: 29 B per particle)
+    pairs = pairs.astype(INDEX)
+    a, b = np.repeat(need.astype(INDEX), counts), nb.idx[pairs]
     npv = len(pairs)
     quad = np.zeros(npv, bool) if quadratic is None else np.asarray(quadratic, bool)[a]
     nm = 5 if quad.any() else 2  # the quadratic monomials for the owners with quadratic weights
     base = 2 * nm * n
+    # row and column numbers of the constraint matrix's assembly as int32 where they fit (as
+    # scipy then stores them): 8 B per entry less, 10 entries per active pair
+    ix = INDEX if max(base + 2 * n, 2 * npv) < np.iinfo(INDEX).max else np.int64
 
     def constraint_matrix(used=None):
         """(C, used): the constraint rows (reproduction, integration) over the 2 npv weight
         changes, the rows that occur numbered compactly (``used``: their full numbers, found
         on the first call). Assembled into preallocated arrays, and called twice (for S and
         for the update) so that neither C nor its assembly is held next to S's factors."""
+        a_, b_ = a.astype(ix), b.astype(ix)  # (copies only where ix is int64)
         dX = X[b] - X[a]
         xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)],
                       axis=1)
@@ -389,8 +399,8 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
             mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
         nq = int(np.count_nonzero(quad))
         size = 2 * (2 * npv + (nm - 2) * nq) + 6 * npv
-        rows = np.empty(size, np.int64)
-        cols = np.empty(size, np.int64)
+        rows = np.empty(size, ix)
+        cols = np.empty(size, ix)
         vals = np.empty(size)
         at = 0
 
@@ -399,24 +409,24 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
             k = len(r)
             rows[at:at + k], cols[at:at + k], vals[at:at + k] = r, c, v
             at += k
-        col = np.arange(npv)
+        col = np.arange(npv, dtype=ix)
         for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
             for m, v in enumerate(mono):
                 keep = slice(None) if m < 2 else quad
-                put(((a * 2 + i) * nm + m)[keep], (2 * col + i)[keep], (v / scale[a])[keep])
+                put(((a_ * 2 + i) * nm + m)[keep], (2 * col + i)[keep], (v / scale[a])[keep])
         del mono, xi
         for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
             for k, tk in enumerate((t1, t2)):
-                put(base + 2 * b + k, 2 * col + i,
+                put(base + 2 * b_ + k, 2 * col + i,
                     areas[a] * np.einsum("pk,pk->p", tk[b], ti[a]) / areas[b])
-            put(base + 2 * a + i, 2 * col + i, -np.ones(npv))
-        del col
+            put(base + 2 * a_ + i, 2 * col + i, -np.ones(npv))
+        del col, a_, b_
         if used is None:
             mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly
             mask[rows] = True
             used = np.flatnonzero(mask)
             del mask
-        compact = np.empty(base + 2 * n, np.int64)
+        compact = np.empty(base + 2 * n, ix)
         compact[used] = np.arange(len(used))
         rows = compact[rows]
         del compact
@@ -428,10 +438,14 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     integ = used >= base
     pb, kb = np.divmod(used[integ] - base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
+    del res, integ, pb, kb  # not needed past the target (16 B per particle less)
     w = np.repeat(cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
                   * areas[b], 2)
     S = (C @ sp.diags(w) @ C.T).tocsc()
     del C  # assembled again for the update, after the factors are gone (peak memory)
+    # hand C's freed assembly back before the factors allocate (they are mmap'ed and do not
+    # reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
+    release_freed_memory()
     if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
         eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
         S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
@@ -553,15 +567,18 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     _check_coincident(X, source)
     frames = local_frames(np.asarray(normals, float), tangents)
     Nrm = np.ascontiguousarray(frames[:, 2])
+    # rows t1, t2 only (all the set-up reads; the normals are Nrm): 24 B per particle less
+    frames = np.ascontiguousarray(frames[:, :2])
     if spacing is None:
         spacing = np.sqrt(areas)
     spacing = np.ascontiguousarray(np.broadcast_to(np.asarray(spacing, float), (n,)))
     h = h_factor * spacing
-    nb = find_neighbours(X, h)
+    nb = find_neighbours(X, h, reverse=False)  # rev added below, after the correction's peak
     if gradient_order not in (1, 2):
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
     G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
     _check_correction(eig, X, nb, source)
+    del eig
     quadratic = np.zeros(n, bool)
     if hourglass_normal == "auto":
         hourglass_normal = "director" if gradient_order == 2 else "membrane"
@@ -574,6 +591,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
                                               boundary_vectors(X, Nrm, cells), quadratic)
         release_freed_memory()  # the factorisation's freed heap, before what follows allocates
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
+    nb = nb.with_reverse()  # 4 B per pair that the weights' set-up above did not hold
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
         W[pairs] = cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))

@@ -50,6 +50,12 @@ class NeighbourList:
         """(npairs,) int64 particle a of pair p (computed on demand, not stored)."""
         return np.repeat(np.arange(len(self.ptr) - 1, dtype=np.int64), self.counts)
 
+    def with_reverse(self) -> "NeighbourList":
+        """The same lists with ``rev`` (the reverse-pair positions) computed."""
+        rev = np.empty(len(self.idx), dtype=INDEX)
+        _reverse(self.ptr, self.idx, rev)
+        return NeighbourList(self.ptr, self.idx, rev)
+
     def blocks(self, size: int | None = None):
         """The pairs in consecutive blocks of whole lists, about ``size`` pairs each (default:
         npairs / BLOCK_FRACTION, between MIN_PAIR_BLOCK and PAIR_BLOCK).
@@ -154,8 +160,13 @@ def _reverse(ptr, idx, rev):
             rev[p] = lo
 
 
-def find_neighbours(positions: np.ndarray, h: np.ndarray) -> NeighbourList:
-    """All pairs within the kernel support 2 h_ab, in the reference configuration."""
+def find_neighbours(positions: np.ndarray, h: np.ndarray, reverse: bool = True
+                    ) -> NeighbourList:
+    """All pairs within the kernel support 2 h_ab, in the reference configuration.
+
+    reverse=False leaves ``rev`` empty (length 0), for a caller that adds it later with
+    :meth:`NeighbourList.with_reverse` (the model's set-up: 4 bytes per pair less while the
+    gradient weights and their integration correction are formed)."""
     X = np.ascontiguousarray(positions, dtype=np.float64)
     h = np.ascontiguousarray(h, dtype=np.float64)
     n = len(X)
@@ -177,6 +188,5 @@ def find_neighbours(positions: np.ndarray, h: np.ndarray) -> NeighbourList:
         raise ValueError(f"neighbour search: {ptr[-1]} pairs exceed the int32 indices")
     idx = np.empty(ptr[-1], dtype=INDEX)
     _lists(X, h, SUPPORT, key, order, skey, dims, ptr, idx, True)
-    rev = np.empty(ptr[-1], dtype=INDEX)
-    _reverse(ptr, idx, rev)
-    return NeighbourList(ptr, idx, rev)
+    nb = NeighbourList(ptr, idx, np.zeros(0, dtype=INDEX))
+    return nb.with_reverse() if reverse else nb
