@@ -187,8 +187,11 @@ def available_bytes() -> float:
 def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     """In this (fresh) process: peak memory of building and stepping the N-particle model."""
     # load the compiled kernels (those of the time-step estimate too) and the modules the
-    # set-up imports, allocate the thread pool: a process's fixed cost, not a particle's
-    warm = build(50, 1, shape, global_estimate=True)
+    # set-up imports, allocate the thread pool: a process's fixed cost, not a particle's. The
+    # estimate runs on the measured build's thread count, whose force-pass variant it loads
+    # (on 1 thread the 2-thread variant was loaded in the measured set-up: about 1.5 MB, 0.6
+    # kB per particle of the cylinder at N = 2 500)
+    warm = build(50, thread_counts[-1], shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
