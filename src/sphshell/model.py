@@ -344,10 +344,15 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     model_from_arrays applies it to nearly flat models only (:func:`_nearly_flat`). Only the
     weights of the particles where R_b - B_b exceeds tol times their spacing change (on a
     regular grid: a band along the boundary). Returns (G_new, max residual |R - B| / spacing
-    after).
+    after). G may also be a function that forms the weights: it is then called twice, before
+    and after the factorisation, so that no weights are held next to the factors (16 B per
+    pair; model_from_arrays passes one).
     """
     X = np.asarray(positions, float)
     n = len(X)
+    form = G if callable(G) else None
+    if form is not None:
+        G = form()
     t1 = frames[:, 0]
     t2 = frames[:, 1]
 
@@ -366,6 +371,8 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     need = np.flatnonzero(np.max(np.abs(res), axis=1) > tol * scale)
     if len(need) == 0:
         return G, float(np.max(np.abs(res) / scale[:, None]))
+    if form is not None:
+        del G  # formed again for the update: not held next to the factors
     # active owners: the particles needing a correction (the others keep their weights); their
     # pairs are the whole lists ptr[a]:ptr[a+1]
     counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
@@ -463,8 +470,11 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
                          M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
         del S
     C, _ = constraint_matrix(used)
-    Gn = np.array(G, dtype=float, copy=True)
-    Gn[pairs] += (w * (C.T @ lam)).reshape(-1, 2)
+    dG = (w * (C.T @ lam)).reshape(-1, 2)
+    del C, w, lam  # before the weights are formed again or copied (peak memory)
+    Gn = np.array(G, dtype=float, copy=True) if form is None else form()
+    Gn[pairs] += dG
+    del dG
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
 
 
@@ -518,6 +528,18 @@ def _with_quadratic_weights(X, frames, areas, h, nb: NeighbourList, G_linear):
     quadratic = eig2 >= MIN_CORRECTION_EIGENVALUE
     G = np.where(quadratic[nb.owner][:, None], G2, G_linear)
     return G, quadratic
+
+
+def _gradient_weights(X, frames, areas, h, nb: NeighbourList, gradient_order: int, source):
+    """(G, quadratic): the Eq. (4)-(5) weights (checked, :func:`_check_correction`), or with
+    gradient_order = 2 the quadratic-consistent ones where a particle's neighbourhood supports
+    them (:func:`_with_quadratic_weights`), and the mask of the particles that have those."""
+    G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
+    _check_correction(eig, X, nb, source)
+    del eig
+    if gradient_order == 2:
+        return _with_quadratic_weights(X, frames, areas, h, nb, G)
+    return G, np.zeros(len(X), bool)
 
 
 def _symmetric_components(T: np.ndarray) -> np.ndarray:
@@ -576,18 +598,21 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     nb = find_neighbours(X, h, reverse=False)  # rev added below, after the correction's peak
     if gradient_order not in (1, 2):
         raise ModelError(f"{source}: gradient_order must be 1 or 2, got {gradient_order}")
-    G, eig = corrected_gradient_weights(X, frames, areas, h, nb)
-    _check_correction(eig, X, nb, source)
-    del eig
-    quadratic = np.zeros(n, bool)
     if hourglass_normal == "auto":
         hourglass_normal = "director" if gradient_order == 2 else "membrane"
-    if gradient_order == 2:
-        G, quadratic = _with_quadratic_weights(X, frames, areas, h, nb, G)
+
+    def weights():
+        return _gradient_weights(X, frames, areas, h, nb, gradient_order, source)
+    G, quadratic = weights()
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     if integration_correction and cells and _nearly_flat(h, grad_N):
-        del grad_X, grad_N, gsum  # formed again from the corrected weights (peak memory)
-        G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb, G,
+        # the gradients are formed again from the corrected weights, and the weights are formed
+        # again (the same numbers) after the correction's factorisation, so that neither is
+        # held next to its factors: plate 250 x 100 peak 2.10 -> 1.80 kB per particle, for
+        # one more weight set-up (0.15 s of its 1 s)
+        del grad_X, grad_N, gsum, G
+        G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb,
+                                              lambda: weights()[0],
                                               boundary_vectors(X, Nrm, cells), quadratic)
         release_freed_memory()  # the factorisation's freed heap, before what follows allocates
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
