@@ -212,6 +212,38 @@ def test_rigid_modes_in_reference_kernel(small_panel):
         assert np.max(np.abs(K @ r.ravel())) < 1e-9 * scale * np.max(np.abs(r))
 
 
+def test_estimate_kernels_form_rotation_axes_bit_for_bit(small_panel, small_plate):
+    """The time-step estimate's compiled products form the rotation axes themselves
+    (kernels._axes_entries, no (n, 2, 3) array held): the same bits as rotation_axes, at the
+    reference and at rotated states (with R), also where t_1 degenerates along d."""
+    from sphshell import kernels
+
+    @numba.njit
+    def axes_of(d, R, t1):
+        out = np.empty((d.shape[0], 2, 3))
+        for a in range(d.shape[0]):
+            e = kernels._axes_entries(a, d, R, t1)
+            for k in range(3):
+                out[a, 0, k] = e[k]
+                out[a, 1, k] = e[3 + k]
+        return out
+
+    none = np.empty((0, 3, 3))
+    for m in (small_panel, small_plate):
+        x, d, R = _deformed(m, seed=4, dth=0.3)
+        d = d * (1.0 + 0.01 * np.random.default_rng(5).standard_normal((m.n, 1)))  # not unit
+        for dd, RR in ((m.normals, None), (d, None), (d, R)):
+            ref = tg.rotation_axes(m, dd, RR)
+            new = axes_of(np.ascontiguousarray(dd), none if RR is None else RR, m.tangent1)
+            assert ref.tobytes() == new.tobytes()
+    # t_1 along d at some particles: the fallback axis (least aligned with d)
+    m = small_plate
+    d = m.normals.copy()
+    d[:3] = m.tangent1[:3]
+    ref = tg.rotation_axes(m, d)
+    assert ref.tobytes() == axes_of(d, none, m.tangent1).tobytes()
+
+
 def test_apply_increment():
     m = model_from_geometry(cylindrical_panel(50.0, 20.0, np.pi / 3, 6, 4), 1.0, STEEL)
     x, d, R = _deformed(m, seed=2)

@@ -468,14 +468,17 @@ def power_iterations(matvec, z, iterations: int):
     return lam, z
 
 
-def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=None):
+def stiffness_product(mech: Mechanics, x, d, R, z, ws: Workspace, threads=None):
     """M^-1/2 K M^-1/2 z at the state (x, d) for z (5n,): K z by central differences of the
     generalised internal force along the translations z[:, :3] and rotations z[:, 3:] about
-    ``axes`` (n, 2, 3) (:func:`sphshell.tangent.rotation_axes`). Compiled perturbation and
-    accumulation (:func:`sphshell.kernels.perturbed_configuration`): besides the result, two
-    (n, 3) configurations and the M^-1/2 factors are all it allocates (it runs while the
-    solver's arrays are allocated, so its temporaries add to a run's peak memory)."""
+    the axes :func:`sphshell.tangent.rotation_axes` (model, d, R) (R: the rotations (n, 3, 3),
+    or None). Compiled perturbation and accumulation, which form the axes particle by particle
+    (:func:`sphshell.kernels.perturbed_configuration`): besides the result, two (n, 3)
+    configurations and the M^-1/2 factors are all it allocates (it runs while the solver's
+    arrays are allocated, so its temporaries add to a run's peak memory)."""
     m = mech.model
+    R = np.empty((0, 3, 3)) if R is None else np.ascontiguousarray(R, dtype=float)
+    t1 = m.tangent1  # rotation_axes's reference tangent (model.frames[:, 0])
     zq = np.ascontiguousarray(z, dtype=float).reshape(-1, 5)
     w = 1.0 / np.sqrt(mech.mass)  # M^-1/2 (translations, then rotations), held only here
     qt = float(np.max(np.abs(zq[:, :3]).max(axis=1) * w))  # largest translation, rotation
@@ -486,10 +489,10 @@ def stiffness_product(mech: Mechanics, x, d, axes, z, ws: Workspace, threads=Non
     out = np.zeros((m.n, 5))
     xp, dp = np.empty((m.n, 3)), np.empty((m.n, 3))
     for sgn in (1.0, -1.0):
-        kernels.perturbed_configuration(x, d, zq, mech.mass, mech.inertia, axes, sgn * eps, xp,
-                                        dp)
+        kernels.perturbed_configuration(x, d, R, t1, zq, mech.mass, mech.inertia, sgn * eps,
+                                        xp, dp)
         internal_forces(mech, xp, dp, ws=ws, threads=threads)
-        kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, -sgn, out)  # -dPi/dq
+        kernels.add_generalized_forces(ws.f_cons, ws.tau, d, R, t1, -sgn, out)  # -dPi/dq
     del xp, dp
     out[:, :3] *= (1.0 / np.sqrt(mech.mass) / (2.0 * eps))[:, None]
     out[:, 3:] *= (1.0 / np.sqrt(mech.inertia) / (2.0 * eps))[:, None]
@@ -502,14 +505,12 @@ def max_frequency(mech: Mechanics, x=None, d=None, *, threads: int | None = None
     square root of the largest eigenvalue of M^-1/2 K M^-1/2 (:func:`_top_eigenpair`), K v by
     central differences of the internal force. With return_mode, also the unit eigenvector
     (5n,) in mass-scaled generalised coordinates (a start vector for later checks)."""
-    from .tangent import rotation_axes
-
     m = mech.model
     x = m.positions if x is None else x
     d = m.normals if d is None else d
-    axes = rotation_axes(m, d)
     ws = ws or Workspace.allocate(m.n, outputs=False)
-    lam, vec = _top_eigenpair(lambda z: stiffness_product(mech, x, d, axes, z, ws, threads),
+    # no (n, 2, 3) axes held: the products form them (48 B per particle of the set-up's peak)
+    lam, vec = _top_eigenpair(lambda z: stiffness_product(mech, x, d, None, z, ws, threads),
                               5 * m.n, 0, tol)
     omega = math.sqrt(max(lam, 0.0))
     return (omega, vec) if return_mode else omega
@@ -538,8 +539,6 @@ def most_damped_mode(mech: Mechanics, *, threads: int | None = None,
     """(c_max, omega_c): the largest eigenvalue of M^-1/2 C M^-1/2 (C the linearised artificial
     viscosity, :func:`_viscous_product`) and the Rayleigh frequency of its mode,
     sqrt(z.K z / z.z) with the mode's translations z (:func:`stiffness_product`)."""
-    from .tangent import rotation_axes
-
     m = mech.model
     ws = ws or Workspace.allocate(m.n, outputs=False)
     lam, vec = _top_eigenpair(lambda z: _viscous_product(mech, z, ws, threads), 3 * m.n, 1,
@@ -550,8 +549,7 @@ def most_damped_mode(mech: Mechanics, *, threads: int | None = None,
     del vec  # the set-up's temporaries add to a run's peak memory: one vector at a time
     zc = zc.ravel()
     zc /= np.linalg.norm(zc)
-    axes = rotation_axes(m, m.normals)
-    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, axes, zc,
+    om_c = math.sqrt(max(float(zc @ stiffness_product(mech, m.positions, m.normals, None, zc,
                                                       ws, threads)), 1e-300))
     return c_max, om_c
 
@@ -595,11 +593,8 @@ def current_max_frequency(mech: Mechanics, x, d, R, z, iterations: int = 3,
     """(omega, z'): a lower bound on omega_max of the current state by a few power iterations
     from the mode z of an earlier state (the Rayleigh quotient of the last iterate). ws, if
     given, is overwritten (scratch)."""
-    from .tangent import rotation_axes
-
-    axes = rotation_axes(mech.model, d, R)
     ws = ws or Workspace.allocate(mech.model.n, outputs=False)
-    lam, z = power_iterations(lambda y: stiffness_product(mech, x, d, axes, y, ws, threads), z,
+    lam, z = power_iterations(lambda y: stiffness_product(mech, x, d, R, y, ws, threads), z,
                               iterations)
     return math.sqrt(max(lam, 0.0)), z
 

@@ -40,7 +40,6 @@ from .explicit import (ExplicitSettings, ExplicitSolver, Mechanics, State, Works
 from .geometry import rectangular_plate
 from .material import ElasticMaterial
 from .model import model_from_geometry
-from .tangent import rotation_axes
 
 HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
 
@@ -106,11 +105,11 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
                               m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
     # and the products of the time-step estimate (explicit.stiffness_product)
-    axes = rotation_axes(m, m.normals)
     z = np.zeros((m.n, 5))
-    kernels.perturbed_configuration(m.positions, m.normals, z, mech.mass, mech.inertia, axes,
-                                    dt, np.empty((m.n, 3)), np.empty((m.n, 3)))
-    kernels.add_generalized_forces(ws.f_cons, ws.tau, axes, 1.0, z)
+    none = np.empty((0, 3, 3))  # no rotations: the axes of the reference state
+    kernels.perturbed_configuration(m.positions, m.normals, none, m.tangent1, z, mech.mass,
+                                    mech.inertia, dt, np.empty((m.n, 3)), np.empty((m.n, 3)))
+    kernels.add_generalized_forces(ws.f_cons, ws.tau, m.normals, none, m.tangent1, 1.0, z)
 
 
 def _start_helper(threads: int) -> subprocess.Popen:

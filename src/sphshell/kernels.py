@@ -967,11 +967,55 @@ advance = _by_threads(_advance, "advance", _advance_py.__doc__)
 # --------------------------------------------------------------------------------------------
 # products of the linearised model (time-step estimate): no temporaries of the model's size
 # --------------------------------------------------------------------------------------------
+@njit(cache=True, inline="always")
+def _axes_entries(a, d, R, t1):
+    """The rotation axes e_1, e_2 of particle a as :func:`sphshell.tangent.rotation_axes`
+    forms them, the same operations in the same order (bit for bit with NumPy 2.4: its sums
+    over 3 components add from 0 in order, its einsum R t_1 as (0 + 2) + 1, as measured;
+    tests/test_tangent.py checks it): d made unit, u = R_a t_1 (t_1 where R has no rows), e_1
+    = u minus its component along d, normalised (the global axis least aligned with d where
+    that vanishes), e_2 = d x e_1. Formed where the products need them, so that the estimate
+    holds no (n, 2, 3) axes (48 B per particle)."""
+    d0, d1, d2 = d[a, 0], d[a, 1], d[a, 2]
+    nd = math.sqrt(((0.0 + d0 * d0) + d1 * d1) + d2 * d2)
+    d0, d1, d2 = d0 / nd, d1 / nd, d2 / nd
+    if R.shape[0] > 0:  # in the order of NumPy's einsum "nij,nj->ni" (measured, NumPy 2.4)
+        u0 = 0.0 + ((R[a, 0, 0] * t1[a, 0] + R[a, 0, 2] * t1[a, 2]) + R[a, 0, 1] * t1[a, 1])
+        u1 = 0.0 + ((R[a, 1, 0] * t1[a, 0] + R[a, 1, 2] * t1[a, 2]) + R[a, 1, 1] * t1[a, 1])
+        u2 = 0.0 + ((R[a, 2, 0] * t1[a, 0] + R[a, 2, 2] * t1[a, 2]) + R[a, 2, 1] * t1[a, 1])
+    else:
+        u0, u1, u2 = t1[a, 0], t1[a, 1], t1[a, 2]
+    c = ((0.0 + u0 * d0) + u1 * d1) + u2 * d2
+    e0, e1, e2 = u0 - c * d0, u1 - c * d1, u2 - c * d2
+    nrm = math.sqrt(((0.0 + e0 * e0) + e1 * e1) + e2 * e2)
+    if nrm < 1e-8:  # the global axis least aligned with d (the first of equals, as argmin)
+        a0, a1, a2 = abs(d0), abs(d1), abs(d2)
+        k = 0
+        if a1 < a0:
+            k = 1
+        if a2 < (a1 if k == 1 else a0):
+            k = 2
+        u0, u1, u2 = 0.0, 0.0, 0.0  # the row k of the identity
+        if k == 0:
+            u0 = 1.0
+        elif k == 1:
+            u1 = 1.0
+        else:
+            u2 = 1.0
+        c = ((0.0 + u0 * d0) + u1 * d1) + u2 * d2
+        e0, e1, e2 = u0 - c * d0, u1 - c * d1, u2 - c * d2
+        nrm = math.sqrt(((0.0 + e0 * e0) + e1 * e1) + e2 * e2)
+    e0, e1, e2 = e0 / nrm, e1 / nrm, e2 / nrm
+    return e0, e1, e2, d1 * e2 - d2 * e1, d2 * e0 - d0 * e2, d0 * e1 - d1 * e0
+
+
 @njit(cache=True, nogil=True)
-def perturbed_configuration(x, d, z, mass, inertia, axes, step, x_out, d_out):
+def perturbed_configuration(x, d, R, t1, z, mass, inertia, step, x_out, d_out):
     """The configuration q + step M^-1/2 z for a generalised vector z (n, 5) in mass-scaled
     coordinates: x_out = x + step w_t z_t, d_out = exp(theta) d with the rotation vector
-    theta = step w_r (z_3 e_1 + z_4 e_2) about the axes e (n, 2, 3) (Eq. 25, Rodrigues).
+    theta = step w_r (z_3 e_1 + z_4 e_2) about the axes e of :func:`sphshell.tangent.
+    rotation_axes` (model, d, R), formed here from d, the rotations R (n, 3, 3), or none
+    (0, 3, 3), and the reference tangents t1 (:func:`_axes_entries`) (Eq. 25, Rodrigues).
     w_t = 1 / sqrt(mass), w_r = 1 / sqrt(inertia): M^-1/2 of the translations and of the
     rotations of each particle, formed here (two model-sized arrays fewer at set-up)."""
     n = x.shape[0]
@@ -980,10 +1024,11 @@ def perturbed_configuration(x, d, z, mass, inertia, axes, step, x_out, d_out):
         for k in range(3):
             x_out[a, k] = x[a, k] + st * z[a, k]
         sr = step * (1.0 / math.sqrt(inertia[a]))
-        t0 = sr * (z[a, 3] * axes[a, 0, 0] + z[a, 4] * axes[a, 1, 0])
-        t1 = sr * (z[a, 3] * axes[a, 0, 1] + z[a, 4] * axes[a, 1, 1])
-        t2 = sr * (z[a, 3] * axes[a, 0, 2] + z[a, 4] * axes[a, 1, 2])
-        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
+        e00, e01, e02, e10, e11, e12 = _axes_entries(a, d, R, t1)
+        t0 = sr * (z[a, 3] * e00 + z[a, 4] * e10)
+        t1_ = sr * (z[a, 3] * e01 + z[a, 4] * e11)
+        t2 = sr * (z[a, 3] * e02 + z[a, 4] * e12)
+        r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1_, t2)
         d0, d1, d2 = d[a, 0], d[a, 1], d[a, 2]
         d_out[a, 0] = r00 * d0 + r01 * d1 + r02 * d2
         d_out[a, 1] = r10 * d0 + r11 * d1 + r12 * d2
@@ -991,15 +1036,17 @@ def perturbed_configuration(x, d, z, mass, inertia, axes, step, x_out, d_out):
 
 
 @njit(cache=True, nogil=True)
-def add_generalized_forces(f_cons, tau, axes, coef, out):
+def add_generalized_forces(f_cons, tau, d, R, t1, coef, out):
     """out (n, 5) += coef (f, tau . e_1, tau . e_2): -dPi/dq of an internal-force evaluation
-    in the generalised coordinates (translations, rotations about the axes e), accumulated in
-    place; :func:`sphshell.tangent.generalized_forces_of` returns the same as a new array."""
+    in the generalised coordinates (translations, rotations about the axes e of
+    :func:`sphshell.tangent.rotation_axes` (model, d, R), formed here as in
+    :func:`perturbed_configuration`), accumulated in place;
+    :func:`sphshell.tangent.generalized_forces_of` returns the same as a new array, from the
+    axes array."""
     n = f_cons.shape[0]
     for a in range(n):
         for k in range(3):
             out[a, k] += coef * f_cons[a, k]
-        out[a, 3] += coef * (tau[a, 0] * axes[a, 0, 0] + tau[a, 1] * axes[a, 0, 1]
-                             + tau[a, 2] * axes[a, 0, 2])
-        out[a, 4] += coef * (tau[a, 0] * axes[a, 1, 0] + tau[a, 1] * axes[a, 1, 1]
-                             + tau[a, 2] * axes[a, 1, 2])
+        e00, e01, e02, e10, e11, e12 = _axes_entries(a, d, R, t1)
+        out[a, 3] += coef * (tau[a, 0] * e00 + tau[a, 1] * e01 + tau[a, 2] * e02)
+        out[a, 4] += coef * (tau[a, 0] * e10 + tau[a, 1] * e11 + tau[a, 2] * e12)
