@@ -373,19 +373,33 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         return G, float(np.max(np.abs(res) / scale[:, None]))
     if form is not None:
         del G  # formed again for the update: not held next to the factors
-    # active owners: the particles needing a correction (the others keep their weights); their
-    # pairs are the whole lists ptr[a]:ptr[a+1]
-    counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
-    pairs = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
-    pairs += np.arange(len(pairs), dtype=np.int64)
-    # pairs, owners and neighbours as int32 (pair and particle numbers fit: the neighbour
-    # lists' int32 indices), which they are held as through the factorisation: 12 B per
-    # active pair less (plate 250 x 100: 29 B per particle)
-    pairs = pairs.astype(INDEX)
-    a, b = np.repeat(need.astype(INDEX), counts), nb.idx[pairs]
+    def active():
+        """(pairs, a, b, quad): the active pairs, their owners and neighbours (int32: pair and
+        particle numbers fit, as in the neighbour lists), and the owners with quadratic
+        weights. The active owners are the particles needing a correction (the others keep
+        their weights); their pairs are the whole lists ptr[a]:ptr[a+1]. Formed where needed
+        (a few index operations), not held through the factorisation: plate 250 x 100, 29 B
+        per particle (50 x 50: 91 B)."""
+        counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
+        p = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
+        p += np.arange(len(p), dtype=np.int64)
+        p = p.astype(INDEX)
+        a = np.repeat(need.astype(INDEX), counts)
+        q = np.zeros(len(p), bool) if quadratic is None else np.asarray(quadratic, bool)[a]
+        return p, a, nb.idx[p], q
+
+    def pair_weights():
+        """(2 npv,) the metric w_p = W_ab A_b of the smallest change, twice per pair (formed
+        where needed, not held through the factorisation: 39 B per particle at 250 x 100)."""
+        _, a, b, _ = active()
+        return np.repeat(cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1),
+                                            0.5 * (h[a] + h[b])) * areas[b], 2)
+
+    pairs, _, _, quad = act = active()
     npv = len(pairs)
-    quad = np.zeros(npv, bool) if quadratic is None else np.asarray(quadratic, bool)[a]
     nm = 5 if quad.any() else 2  # the quadratic monomials for the owners with quadratic weights
+    nq = int(np.count_nonzero(quad))
+    del pairs, quad, act, _
     base = 2 * nm * n
     # row and column numbers of the constraint matrix's assembly as int32 where they fit (as
     # scipy then stores them): 8 B per entry less, 10 entries per active pair
@@ -396,6 +410,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         changes, the rows that occur numbered compactly (``used``: their full numbers, found
         on the first call). Assembled into preallocated arrays, and called twice (for S and
         for the update) so that neither C nor its assembly is held next to S's factors."""
+        a, b, quad = active()[1:]
         a_, b_ = a.astype(ix), b.astype(ix)  # (copies only where ix is int64)
         dX = X[b] - X[a]
         xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)],
@@ -404,7 +419,6 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         mono = [xi[:, 0], xi[:, 1]]
         if nm > 2:
             mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
-        nq = int(np.count_nonzero(quad))
         size = 2 * (2 * npv + (nm - 2) * nq) + 6 * npv
         rows = np.empty(size, ix)
         cols = np.empty(size, ix)
@@ -446,9 +460,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     pb, kb = np.divmod(used[integ] - base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
     del res, integ, pb, kb  # not needed past the target (16 B per particle less)
-    w = np.repeat(cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))
-                  * areas[b], 2)
-    S = (C @ sp.diags(w) @ C.T).tocsc()
+    S = (C @ sp.diags(pair_weights()) @ C.T).tocsc()
     del C  # assembled again for the update, after the factors are gone (peak memory)
     # hand C's freed assembly back before the factors allocate (they are mmap'ed and do not
     # reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
@@ -470,10 +482,10 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
                          M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
         del S
     C, _ = constraint_matrix(used)
-    dG = (w * (C.T @ lam)).reshape(-1, 2)
-    del C, w, lam  # before the weights are formed again or copied (peak memory)
+    dG = (pair_weights() * (C.T @ lam)).reshape(-1, 2)
+    del C, lam  # before the weights are formed again or copied (peak memory)
     Gn = np.array(G, dtype=float, copy=True) if form is None else form()
-    Gn[pairs] += dG
+    Gn[active()[0]] += dG
     del dG
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
 
