@@ -373,6 +373,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         return G, float(np.max(np.abs(res) / scale[:, None]))
     if form is not None:
         del G  # formed again for the update: not held next to the factors
+
     def active():
         """(pairs, a, b, quad): the active pairs, their owners and neighbours (int32: pair and
         particle numbers fit, as in the neighbour lists), and the owners with quadratic
