@@ -368,6 +368,37 @@ def test_band_cholesky_solves_and_finds_the_eigenpairs_nearest_zero():
     assert OrderedFactors(P[ordering][:, ordering].tocsc(), ordering).positive_definite
 
 
+def test_band_arrays_are_reused_only_once_their_factors_are_dropped():
+    """The band of K_FF goes into a pooled array that no live factors hold: two factorisations
+    held at once get two arrays, each solving its own system; a dropped one's array is reused,
+    zeroed outside the pattern (the same band as a new array)."""
+    import scipy.sparse as sp
+    from sphshell.static import BandCholesky, SubmatrixMaps, band_layout
+    rng = np.random.default_rng(7)
+    n = 40
+    R = sp.random(n, n, density=0.1, random_state=rng)
+    A = (R + R.T + sp.diags(np.full(n, 10.0))).tocsr()
+    A.sort_indices()
+    free = np.ones(n, bool)
+    free[[0, 7]] = False
+    maps = SubmatrixMaps(A, free, ~free)
+    order, b = band_layout(maps.free_free_csr(A))
+    maps.set_band(order, b)
+    first = maps.free_free_band(A)
+    fresh = first.copy()
+    f1 = BandCholesky(first, order)
+    f2 = BandCholesky(maps.free_free_band(A * 2.0), order)
+    assert f1.c is not f2.c
+    rhs = rng.standard_normal(n - 2)
+    K = A[free][:, free]
+    assert np.allclose(K @ f1.solve(rhs), rhs) and np.allclose(2.0 * K @ f2.solve(rhs), rhs)
+    held = id(f1.c)  # (the pool keeps the array alive: its id stays its own)
+    del f1, first
+    again = maps.free_free_band(A)
+    assert id(again) == held and np.array_equal(again, fresh)
+    assert np.allclose(2.0 * K @ f2.solve(rhs), rhs)  # untouched by the reuse
+
+
 def test_band_layout_lays_a_strip_out_along_its_length():
     """A strip of 7 x 90 nodes (5 unknowns each, coupled within 4 spacings, numbered at
     random): the spectral ordering of the nodes runs along the strip (its Fiedler vector), and

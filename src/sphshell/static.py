@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import sys
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -510,11 +511,10 @@ class SubmatrixMaps:
         self.indptr, self.indices = K.indptr.copy(), K.indices  # (tangents share indices)
         rows = np.repeat(np.arange(K.shape[0], dtype=np.int32), np.diff(K.indptr))
         self._free = free
-        self._tag_ff = self._tags(K, rows, free, free)
-        self._ff = None  # K_FF's csc gather, formed when first needed (sparse LU, checks)
+        self.ff_csr = self._selection(K, rows, free, free)  # (positions in K.data, indices,
+        self._ff = None  # indptr, shape); K_FF's csc gather, formed when first needed (LU)
         self.ff_ordered = None
-        fp = self._tags(K, rows, free, prescribed)
-        self.fp = (fp.data.astype(np.int64) - 1, fp.indices, fp.indptr, fp.shape)
+        self.fp = self._selection(K, rows, free, prescribed)
 
     @property
     def ff(self):
@@ -522,19 +522,25 @@ class SubmatrixMaps:
             self._ff = self._gather(self._tag_ff)
         return self._ff
 
+    @property
+    def _tag_ff(self) -> sp.csr_matrix:
+        """K_FF's pattern (csr) whose entries are 1 + their positions in K.data."""
+        m, i, p, shape = self.ff_csr
+        return sp.csr_matrix(((m + 1).astype(np.float64), i, p), shape=shape)
+
     @staticmethod
-    def _tags(K, rows, row_mask, col_mask) -> sp.csr_matrix:
-        """K[row_mask][:, col_mask] (csr) whose entries are 1 + their positions in K.data: the
-        stored entries kept, in K's order (the masks keep the order of rows and columns); 5x
-        faster than scipy's fancy indexing on the 13 x 139 arch's 3.1 million entries."""
+    def _selection(K, rows, row_mask, col_mask):
+        """K[row_mask][:, col_mask] as (positions in K.data, column indices, indptr, shape),
+        csr: the stored entries kept, in K's order (the masks keep the order of rows and
+        columns); 5x faster than scipy's fancy indexing on the 13 x 139 arch's 3.1 million
+        entries."""
         keep = np.flatnonzero(row_mask[rows] & col_mask[K.indices])
         new_row = np.cumsum(row_mask) - 1
-        new_col = np.cumsum(col_mask) - 1
+        new_col = (np.cumsum(col_mask) - 1).astype(np.int32)
         shape = (int(np.count_nonzero(row_mask)), int(np.count_nonzero(col_mask)))
         indptr = np.zeros(shape[0] + 1, np.int64)
         np.cumsum(np.bincount(new_row[rows[keep]], minlength=shape[0]), out=indptr[1:])
-        return sp.csr_matrix(((keep + 1).astype(np.float64), new_col[K.indices[keep]], indptr),
-                             shape=shape)
+        return keep, new_col[K.indices[keep]], indptr, shape
 
     @staticmethod
     def _gather(tag_ff):
@@ -558,17 +564,34 @@ class SubmatrixMaps:
         # band column p from K's row of the unknown order[p] (K is symmetric to roundoff, 2e-16
         # relative): the reads stream through one stored row, the writes through one band column
         # (in memory order: 1.6x faster than in K's order, 13 x 139 arch)
-        nnz = self._tag_ff.nnz
+        nnz = self.ff_csr[0].shape[0]
         source, target = np.empty(nnz, np.int64), np.empty(nnz, np.int64)
         z = band_gather_map(self.indptr, self.indices, free_index, position, free[order], b,
                             source, target)
         self.band_source, self.band_target = source[:z].copy(), target[:z].copy()
         self.band_shape = (b + 1, free.shape[0])
 
+    BAND_POOL = 3  # band arrays kept for reuse (the current factors, the snapshot's, one more)
+
+    def _band_buffer(self) -> np.ndarray:
+        """A zeroed band array: one of the pool's that nothing else holds any more (its factors
+        were dropped), else a new one. A new 33 MB array (13 x 139 arch) costs its page faults
+        at the first write, 15 ms per gather against 5 ms into a reused one (measured)."""
+        pool = self.__dict__.setdefault("_band_pool", [])
+        for buf in pool:
+            if sys.getrefcount(buf) <= 3:  # the pool's list, this loop and the call's argument
+                buf.fill(0.0)
+                return buf
+        buf = np.zeros(self.band_shape, order="F")
+        if len(pool) < self.BAND_POOL:
+            pool.append(buf)
+        return buf
+
     def free_free_band(self, K, sigma: float = 0.0) -> np.ndarray:
-        """The lower band of K_FF - sigma I (see set_band)."""
+        """The lower band of K_FF - sigma I (see set_band), in a reused array where one is
+        free (the band Cholesky factors overwrite it and keep it)."""
         self._check(K)
-        ab = np.zeros(self.band_shape, order="F")
+        ab = self._band_buffer()
         scatter_entries(K.data, self.band_source, self.band_target, ab.ravel(order="K"))
         if sigma:
             ab[0] -= sigma
@@ -594,9 +617,8 @@ class SubmatrixMaps:
         """K_FF in csr (its rows in K's order): enough where a pattern or the transpose of a
         symmetric K_FF will do, without the csc gather."""
         self._check(K)
-        t = self._tag_ff
-        return sp.csr_matrix((K.data[t.data.astype(np.int64) - 1], t.indices, t.indptr),
-                             shape=t.shape)
+        m, i, p, shape = self.ff_csr
+        return sp.csr_matrix((K.data[m], i, p), shape=shape)
 
     def free_free(self, K) -> sp.csc_matrix:
         self._check(K)
