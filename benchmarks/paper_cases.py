@@ -4,7 +4,7 @@ the Euler column in CalculiX where ccx is installed (item e, benchmarks/calculix
 Each measurement runs in a fresh Python process so that JIT compilation is counted: once with
 the Numba cache emptied (cold) and once with it warm. Prints a table; --json writes one object.
 
-    python benchmarks/paper_cases.py [--json] [--skip-cold] [--arch-ladder]
+    python benchmarks/paper_cases.py [--json] [--skip-cold] [--arch-ladder [--arch-sizes 5x47 ... 17x185]]
 """
 
 from __future__ import annotations
@@ -79,7 +79,10 @@ def main():
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--skip-cold", action="store_true")
     ap.add_argument("--arch-ladder", action="store_true",
-                    help="static vs 30 ms explicit arch at 5x47, 9x93, 13x139 (~15 min)")
+                    help="static vs 30 ms explicit arch at 5x47, 9x93, 13x139 (~4 min)")
+    ap.add_argument("--arch-sizes", nargs="+", default=list(ARCH_LADDER),
+                    help="the ladder's models (examples/semicircular_arch/arch_<size>.toml and "
+                         "_30ms.toml), e.g. 17x185 (~4 min more)")
     a = ap.parse_args()
     rows = {}
     for name, case in CASES.items():
@@ -96,7 +99,7 @@ def main():
     ccx = calculix_row({"wall_s": rows[next(iter(CASES))]["warm_total_s"]})  # None: no ccx
     result = {"cases": rows, "arch_static_over_explicit": st / ex, "calculix_column": ccx}
     if a.arch_ladder:
-        result["arch_static_vs_quasistatic_explicit"] = arch_ladder()
+        result["arch_static_vs_quasistatic_explicit"] = arch_ladder(tuple(a.arch_sizes))
     if a.json:
         print(json.dumps(result, indent=2))
         return
