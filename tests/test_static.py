@@ -403,8 +403,8 @@ def test_band_layout_lays_a_strip_out_along_its_length():
     """A strip of 7 x 90 nodes (5 unknowns each, coupled within 4 spacings, numbered at
     random): the spectral ordering of the nodes runs along the strip (its Fiedler vector), and
     band_layout keeps each node's unknowns together and takes it, as it is narrower than
-    reverse Cuthill-McKee on the unknowns (measured: half-bandwidths 174 and 184; 144 in the
-    strip's row order)."""
+    reverse Cuthill-McKee on the unknowns (measured: half-bandwidths 169-174 and 184; 144 in
+    the strip's row order)."""
     import scipy.sparse as sp
     from scipy.spatial import cKDTree
     from sphshell.static import band_layout, half_bandwidth, spectral_order
@@ -422,9 +422,10 @@ def test_band_layout_lays_a_strip_out_along_its_length():
     order, b = band_layout(E, groups)
     assert sorted(order) == list(range(5 * 630)) and b == half_bandwidth(E, order)
     assert np.all(np.diff(groups[order].reshape(-1, 5), axis=1) == 0)  # unknowns together
-    assert (b, b_rcm) == (174, 184)
     row_order = np.lexsort((np.arange(5 * 630), np.repeat(7 * xy[:, 0] + xy[:, 1], 5)))
     assert half_bandwidth(E, row_order) == 144
+    assert b < b_rcm and b <= 1.25 * 144  # measured 169-174 and 184
+    assert band_layout(E, groups)[1] == b  # the same order again (a fixed start vector)
 
 
 def test_arch_path_is_positive_definite_and_needs_no_eigenvalue_computation(monkeypatch):

@@ -356,9 +356,10 @@ def spectral_order(graph: sp.spmatrix) -> np.ndarray | None:
         return None
     degree = np.asarray(A.sum(axis=1)).ravel()
     L = (sp.diags(degree) - A).tocsc()
-    try:
+    v0 = np.random.default_rng(0).standard_normal(n)  # (ARPACK's own start is random: the
+    try:  # order, and so the factors' roundoff and the path's iteration counts, would vary)
         vals, vecs = spla.eigsh(L, k=2, sigma=-1e-3 * max(float(degree.mean()), 1.0),
-                                which="LM")
+                                which="LM", v0=v0)
     except (RuntimeError, spla.ArpackNoConvergence):
         return None
     return np.argsort(vecs[:, int(np.argsort(vals)[1])], kind="stable")
