@@ -534,3 +534,22 @@ def test_interrupted_static_run_resumes_to_the_same_path(tmp_path, monkeypatch, 
                                                           rel=1e-9)
     assert resumed["increments"] == whole["increments"]
     assert resumed["iterations"] == whole["iterations"]
+
+
+def test_acceleration_off_in_the_case_file_gives_the_same_limit_load(run_variant):
+    """``[static] acceleration = 0`` reaches the solver: plain modified Newton on the 5 x 47
+    arch (to lambda 0.55, past the limit point) follows another sequence of increments to the
+    same limit load (measured: 43 651.7 N in 19 increments accelerated, 43 652.7 N in 18 plain)."""
+    src = ROOT / "examples" / "semicircular_arch_static.toml"
+    runs = {}
+    for depth in (4, 0):
+        mesh = 'file = "semicircular_arch/arch_5x47.inp"'
+        summary, h = run_variant(src, [("max_increments = 300",
+                                        f"max_increments = 300\nacceleration = {depth}\n"
+                                        "lpf_max = 0.55"),
+                                       (mesh, mesh.replace('"semi', f'"{src.parent}/semi'))],
+                                 f"arch_aa{depth}")
+        assert summary["status"] == "completed"
+        runs[depth] = summary
+    a, b = runs[4]["limit_load"]["value"], runs[0]["limit_load"]["value"]
+    assert a != b and a == pytest.approx(b, rel=5e-4)  # another path, the same limit

@@ -240,6 +240,9 @@ class StaticSpec(Strict):
     max_increments: Annotated[int, Field(ge=1)] = 400
     max_iterations: Annotated[int, Field(ge=2)] = 12
     newton: Literal["modified", "full"] = "modified"
+    # modified Newton: Anderson acceleration of the corrections over this many past iterates
+    # (0: plain modified Newton)
+    acceleration: Annotated[int, Field(ge=0, le=20)] = 4
     force_tolerance: Positive = 1e-6
     detect_bifurcation: bool = True
     branch_switch: bool = True

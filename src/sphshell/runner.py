@@ -330,7 +330,7 @@ def run_static_case(built: BuiltCase, out: Path, progress: bool = True, resume: 
     settings = StaticSettings(lpf_max=sp.lpf_max, method=sp.method,
                               initial_increment=sp.initial_increment,
                               max_increments=sp.max_increments, max_iterations=sp.max_iterations,
-                              newton=sp.newton,
+                              newton=sp.newton, acceleration=sp.acceleration,
                               force_tolerance=sp.force_tolerance,
                               detect_bifurcation=sp.detect_bifurcation,
                               branch_switch=sp.branch_switch, hourglass=_hourglass(case),
