@@ -380,13 +380,14 @@ def band_layout(pattern: sp.spmatrix, groups: np.ndarray | None = None
     rows = np.repeat(np.arange(A.shape[0], dtype=np.int32), np.diff(A.indptr))
     b = half_bandwidth(A, order, rows)
     if groups is not None and A.nnz:
-        _, groups = np.unique(groups, return_inverse=True)  # (particles with free unknowns)
+        # (the particles with free unknowns, and the first unknown of each)
+        _, first_of, groups = np.unique(groups, return_index=True, return_inverse=True)
         m = int(groups.max()) + 1
         if m <= SPECTRAL_MAX_NODES:
             # the group graph from the entries between the first unknowns of groups (the
             # unknowns of a particle share its couplings; one missed would only widen the band)
             first = np.zeros(A.shape[0], bool)
-            first[np.unique(groups, return_index=True)[1]] = True
+            first[first_of] = True
             k = np.flatnonzero(first[rows] & first[A.indices])
             G = sp.csr_matrix((np.ones(len(k)), (groups[rows[k]], groups[A.indices[k]])),
                               shape=(m, m))
@@ -516,6 +517,7 @@ class SubmatrixMaps:
         self._ff = None  # indptr, shape); K_FF's csc gather, formed when first needed (LU)
         self.ff_ordered = None
         self.fp = self._selection(K, rows, free, prescribed)
+        self._band_pool: list[np.ndarray] = []  # band arrays for reuse (_band_buffer)
 
     @property
     def ff(self):
@@ -577,8 +579,8 @@ class SubmatrixMaps:
     def _band_buffer(self) -> np.ndarray:
         """A zeroed band array: one of the pool's that nothing else holds any more (its factors
         were dropped), else a new one. A new 33 MB array (13 x 139 arch) costs its page faults
-        at the first write, 15 ms per gather against 5 ms into a reused one (measured)."""
-        pool = self.__dict__.setdefault("_band_pool", [])
+        at the first write: 16 ms per gather against 11 ms into a reused one (measured)."""
+        pool = self._band_pool
         for buf in pool:
             if sys.getrefcount(buf) <= 3:  # the pool's list, this loop and the call's argument
                 buf.fill(0.0)

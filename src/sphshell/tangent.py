@@ -888,7 +888,8 @@ def band_gather_map(indptr, indices, free_index, position, rows_in_order, b, sou
                     source[z] = k
                     target[z] = (q - p) + p * (b + 1)
                     z += 1
-        # the column's writes in memory order (13 ms per gather unsorted, 8 ms sorted)
+        # the column's writes in memory order (profiles of the 13 x 139 arch: 13 ms per gather
+        # with unsorted columns, 8 ms with session 10's map, which was sorted by target)
         by = np.argsort(target[z0:z])
         source[z0:z] = source[z0:z][by]
         target[z0:z] = target[z0:z][by]
