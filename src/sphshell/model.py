@@ -622,7 +622,8 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         # the gradients are formed again from the corrected weights, and the weights are formed
         # again (the same numbers) after the correction's factorisation, so that neither is
         # held next to its factors: plate 250 x 100 peak 2.10 -> 1.80 kB per particle, for
-        # one more weight set-up (0.15 s of its 1 s)
+        # one more weight set-up (the model's set-up 0.72 -> 1.02 s at 250 x 100, 7.9 -> 10.1 s
+        # at 500 x 500, one run each on a shared machine)
         del grad_X, grad_N, gsum, G
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb,
                                               lambda: weights()[0],
