@@ -60,6 +60,11 @@ def arch_ladder(sizes=ARCH_LADDER):
     rows = []
     folder = ROOT / "examples" / "semicircular_arch"
     with tempfile.TemporaryDirectory() as tmp:
+        # untimed runs of the smallest ladder model first: the cold runs above empty the compile cache
+        # case by case, and the last of them (static) does not compile the explicit kernels, so
+        # the ladder's first explicit run compiled them all (5 x 47: 19.7 s instead of 9.3 s)
+        run_with_summary(folder / f"arch_{ARCH_LADDER[0]}_30ms.toml")
+        run_with_summary(static_variant(folder / f"arch_{ARCH_LADDER[0]}.toml", Path(tmp)))
         for size in sizes:
             ex_wall, ex = run_with_summary(folder / f"arch_{size}_30ms.toml")
             st_wall, st = run_with_summary(static_variant(folder / f"arch_{size}.toml",
