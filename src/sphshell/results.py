@@ -123,7 +123,6 @@ class FieldWriter:
         self._error: BaseException | None = None
 
     def write(self, solver):
-        import meshio
         self.wait()
         m, st, ws = self.model, solver.state, solver.ws
         res = ws.resultants if len(ws.resultants) == m.n else solver.resultants()
@@ -138,18 +137,19 @@ class FieldWriter:
             "reaction_force": ws.reaction_forces(),
         }
         name = f"fields/step_{len(self.entries):05d}.vtu"
-        mesh = meshio.Mesh(st.x.copy(), cells, point_data=point_data)
         self.entries.append((float(st.t), name))
         written = list(self.entries)
-        self._writer = threading.Thread(target=self._write_file, args=(mesh, name, written),
+        # meshio is imported (0.4 s, the first time) and its mesh formed in the writer thread
+        self._writer = threading.Thread(target=self._write_file,
+                                        args=(st.x.copy(), cells, point_data, name, written),
                                         name="sphshell-fields")
         self._writer.start()
 
-    def _write_file(self, mesh, name, entries):
-        import meshio
+    def _write_file(self, points, cells, point_data, name, entries):
         try:
+            import meshio
             tmp = self.dir / (name + ".tmp.vtu")
-            meshio.write(tmp, mesh)
+            meshio.write(tmp, meshio.Mesh(points, cells, point_data=point_data))
             os.replace(tmp, self.dir / name)
             write_pvd(self.dir, entries)
         except BaseException as exc:  # raised in the solver's thread by wait()
