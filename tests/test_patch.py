@@ -94,3 +94,23 @@ def test_boundary_vectors_integrate_the_position_gradient():
     assert np.allclose(M, 1600.0 * np.eye(2), rtol=1e-12)
     interior = np.linalg.norm(B, axis=1) == 0
     assert interior.sum() == 81
+
+
+def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch):
+    """The correction's linear system is regularised (flat sets have 6 dependent rows); its
+    refinement step against the unregularised system brings the constraint to roundoff. Without
+    it the residual grew with the plate (measured max |R - B| / spacing: 2.3e-12 / 2.6e-11 /
+    1.0e-10 / 5.6e-10 at 11 x 11 / 41 x 41 / 81 x 81 / 158 x 158), above the tolerance 1e-10
+    that decides which particles need a correction; with it 8e-16 / 1.1e-14 / 3.7e-14 / 2.5e-13."""
+    import sphshell.model as model
+    found = []
+    correct = model.integration_consistent_weights
+
+    def spy(*args, **kwargs):
+        G, residual = correct(*args, **kwargs)
+        found.append(residual)
+        return G, residual
+
+    monkeypatch.setattr(model, "integration_consistent_weights", spy)
+    model_from_geometry(rectangular_plate(40.0, 40.0, 81, 81), 1.0, STEEL)
+    assert len(found) == 1 and found[0] < 1e-12

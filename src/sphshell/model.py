@@ -474,9 +474,12 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         # particle instead of 0.41 s and 3.9 kB on a 250 x 100 plate)
         lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                        options=dict(SymmetricMode=True))
-        del S
         lam = lu.solve(target)
-        del lu
+        # one step of iterative refinement against S without eps: the regularisation alone
+        # left the integration constraint at |R - B| = 5.6e-10 spacings (plate 158 x 158;
+        # 3.6e-9 at 500 x 500), above tol; after it 3e-13 (more steps: 2.5e-13)
+        lam += lu.solve(target - (S @ lam - eps * lam))
+        del lu, S
     else:
         d = S.diagonal()
         lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
