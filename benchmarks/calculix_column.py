@@ -271,14 +271,18 @@ def static_run(nx: int, ny: int, threads: int = 1, keep: Path | None = None, **k
 
 
 def choose_mesh(tolerance: float, candidates=CANDIDATES, threads: int = 1):
-    """Coarsest candidate whose |buckling load error| <= tolerance; all *BUCKLE rows tried."""
+    """Coarsest candidate whose |buckling load error| <= tolerance, else the most accurate one;
+    all *BUCKLE rows tried. S8R converges to slightly below 4 pi^2 EI / L^2 (shear: -0.14 % at
+    100 x 5, +0.03 % at 50 x 5), so an error of sphshell's below that (-0.02 % measured in
+    session 12) has no CalculiX mesh to match: the run then uses the closest (until session 12
+    this raised, and the benchmark's CalculiX row failed wherever ccx was installed)."""
     tried = []
     for nx, ny in candidates:
         row = buckling_load(nx, ny, threads)
         tried.append(row)
         if abs(row["error"]) <= tolerance:
             return row, tried
-    raise RuntimeError(f"no candidate mesh reaches {100 * tolerance:.2f} %: {tried}")
+    return min(tried, key=lambda r: abs(r["error"])), tried
 
 
 def sphshell_run(case: Path = SPHSHELL_CASE) -> dict:
@@ -314,7 +318,8 @@ def calculix_row(sphshell: dict | None = None, mesh: tuple[int, int] | None = No
     sph_wall = sphshell.get("wall_s")
     fit = st["critical_load_fit_N"]
     return {"ccx_version": ccx_version(), "threads": threads, "element": "S8R",
-            "tolerance": tolerance, "tolerance_source": "sphshell run" if err is not None
+            "tolerance": tolerance, "tolerance_reached": abs(chosen["error"]) <= tolerance,
+            "tolerance_source": "sphshell run" if err is not None
             else "SPHSHELL_CRITICAL_ERROR (sphshell's 50x5 value, not measured here)",
             "buckle_meshes": tried, "mesh": chosen["mesh"],
             "buckling_load_N": chosen["buckling_load_N"], "buckling_error": chosen["error"],
@@ -345,7 +350,8 @@ def format_row(r: dict) -> str:
     lines = [f"CalculiX {r['ccx_version']} ({r['threads']} thread), S8R; Euler load "
              f"{P_EULER:.1f} N; mesh = coarsest with |*BUCKLE error| <= "
              f"{100 * r['tolerance']:.2f} % (sphshell's critical-load error: "
-             f"{r['tolerance_source']})",
+             f"{r['tolerance_source']})" + ("" if r.get("tolerance_reached", True) else
+                                            "; no candidate reaches it: the closest is used"),
              f"{'*BUCKLE mesh':>13s} {'P_cr (N)':>10s} {'error':>8s} {'wall (s)':>9s}"]
     for b in r["buckle_meshes"]:
         lines.append(f"{b['mesh']:>13s} {b['buckling_load_N']:10.1f} {100 * b['error']:+7.2f}% "

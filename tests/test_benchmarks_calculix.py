@@ -239,3 +239,15 @@ def test_nonlinear_hemisphere_deck_has_the_halved_quarter_loads():
     loads = [s.replace(" ", "").split(",") for s in _section(deck, "*CLOAD") if s.strip()]
     assert sorted((int(d), float(v)) for _, d, v in loads) == [(1, 200.0), (2, -200.0)]
     assert "NLGEOM" in deck.upper()
+
+
+def test_mesh_choice_falls_back_to_the_closest_candidate(monkeypatch):
+    """S8R converges to slightly below the Euler load (shear), so a sphshell error smaller than
+    that has no mesh to match: the closest candidate is chosen (it raised until session 12)."""
+    errors = {(4, 2): 0.07, (8, 2): 0.02, (50, 5): 3e-4, (100, 5): -1.4e-3}
+    monkeypatch.setattr(cc, "buckling_load", lambda nx, ny, threads=1: {
+        "mesh": f"{nx}x{ny}", "nx": nx, "ny": ny, "error": errors[(nx, ny)]})
+    chosen, tried = cc.choose_mesh(2e-4, candidates=list(errors))
+    assert chosen["mesh"] == "50x5" and len(tried) == 4
+    chosen, tried = cc.choose_mesh(0.03, candidates=list(errors))
+    assert chosen["mesh"] == "8x2" and len(tried) == 2
