@@ -66,7 +66,8 @@ SHORTENING = 60.0
 W0 = L / 1000.0  # imperfection amplitude, as in examples/euler_column.toml
 MAX_INCREMENT = 0.02  # of the step (1.2 mm); see the module docstring
 ELASTICA_60 = 25453.0  # inextensible clamped elastica at 60 mm (examples/references/README.md)
-SPHSHELL_CRITICAL_ERROR = 0.0138  # fallback when sphshell is not run: 21 292 N, 50 x 5
+SPHSHELL_CRITICAL_ERROR = 2e-4  # fallback when sphshell is not run: -0.02 % (21 586.5 N,
+# 50 x 5, session 12; 21 292 N, -1.38 %, in an earlier session)
 # two elements across the width at least: with one, the reduced-integration S8R strip has
 # spurious zero-energy modes and *BUCKLE returns loads near 0 (2x1 ... 20x1 all did)
 CANDIDATES = [(4, 2), (5, 2), (6, 2), (8, 2), (10, 2), (12, 2), (16, 2), (20, 2), (25, 2),
