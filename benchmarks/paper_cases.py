@@ -60,9 +60,9 @@ def arch_ladder(sizes=ARCH_LADDER):
     rows = []
     folder = ROOT / "examples" / "semicircular_arch"
     with tempfile.TemporaryDirectory() as tmp:
-        # untimed runs of the smallest ladder model first: the cold runs above empty the compile cache
-        # case by case, and the last of them (static) does not compile the explicit kernels, so
-        # the ladder's first explicit run compiled them all (5 x 47: 19.7 s instead of 9.3 s)
+        # untimed runs of the smallest ladder model first: the cold runs above empty the compile
+        # cache case by case, and the last of them (static) does not compile the explicit
+        # kernels, so the ladder's first explicit run compiled them all (5 x 47: 19.7 s, not 9.3)
         run_with_summary(folder / f"arch_{ARCH_LADDER[0]}_30ms.toml")
         run_with_summary(static_variant(folder / f"arch_{ARCH_LADDER[0]}.toml", Path(tmp)))
         for size in sizes:
