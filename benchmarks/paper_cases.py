@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, also when imported
 from calculix_column import calculix_row, format_row  # noqa: E402
-from sphshell_runs import run_with_summary  # noqa: E402
+from sphshell_runs import cpu_description, run_with_summary  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -102,12 +102,16 @@ def main():
     ex = rows["semicircular_arch (explicit, 5x47, 3 ms)"]["warm_total_s"]
     st = rows["semicircular_arch (static arc length, 5x47)"]["warm_total_s"]
     ccx = calculix_row({"wall_s": rows[next(iter(CASES))]["warm_total_s"]})  # None: no ccx
-    result = {"cases": rows, "arch_static_over_explicit": st / ex, "calculix_column": ccx}
+    result = {"cases": rows, "arch_static_over_explicit": st / ex, "calculix_column": ccx,
+              "cpu": cpu_description()}
     if a.arch_ladder:
         result["arch_static_vs_quasistatic_explicit"] = arch_ladder(tuple(a.arch_sizes))
     if a.json:
         print(json.dumps(result, indent=2))
         return
+    cpu = result["cpu"]
+    print(f"CPU {cpu['model']} (family/model {cpu['family_model']}, {cpu['mhz']} MHz, "
+          f"{cpu['cores']} cores, {cpu['vector']})")
     print(f"{'case':48s} {'cold (s)':>9s} {'warm (s)':>9s} {'solver (s)':>10s}")
     for name, r in rows.items():
         cold = f"{r['cold_total_s']:9.1f}" if r["cold_total_s"] else f"{'-':>9s}"

@@ -15,6 +15,29 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def cpu_description() -> dict:
+    """The CPU the figures come from: model name, cores, vector extensions (Linux /proc/cpuinfo;
+    elsewhere what platform tells). The same code's step cost differed 1.5-1.7x between two
+    machines of this project (session 12), so every benchmark output names its CPU."""
+    import platform
+    info = {"model": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "vector": None, "family_model": None, "mhz": None}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    fields = dict(line.split(":", 1) for line in text.splitlines() if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    info["model"] = fields.get("model name", info["model"])
+    # family / model numbers and clock: a virtual machine may name only the vendor ("AMD EPYC";
+    # family 23, model 49 is Zen 2)
+    info["family_model"] = f"{fields.get('cpu family', '?')}/{fields.get('model', '?')}"
+    info["mhz"] = float(fields["cpu MHz"]) if "cpu MHz" in fields else None
+    flags = set(fields.get("flags", "").split())
+    info["vector"] = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), None)
+    return info
+
+
 def run_with_summary(case: Path):
     """(wall time in s, summary.json as a dict) of ``sphshell run CASE --quiet``, with this
     checkout's src/ first on the path; a failed run stops the benchmark with its stderr."""

@@ -70,6 +70,9 @@ from sphshell.geometry import cylindrical_panel, rectangular_plate
 from sphshell.material import ElasticMaterial
 from sphshell.model import model_from_geometry, release_freed_memory
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/, also imported
+from sphshell_runs import cpu_description  # noqa: E402
+
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 
 # (nx, ny) of each size; the plate is nx x ny particles at 2 mm spacing
@@ -309,12 +312,16 @@ def main(argv=None):
         "sizes": rows,
         "numba": numba.__version__, "numpy": np.__version__, "python": sys.version.split()[0],
         "machine": platform.processor() or platform.machine(),
+        "cpu": cpu_description(),
     }
     if a.json:
         print(json.dumps(out, indent=2))
         return out
+    cpu = out["cpu"]
     print(f"explicit step cost, clamped flat plates and cylindrical panels; numba "
-          f"{numba.__version__}, {nmax} thread(s) available")
+          f"{numba.__version__}, {nmax} thread(s) available; CPU {cpu['model']} "
+          f"(family/model {cpu['family_model']}, {cpu['mhz']} MHz, {cpu['cores']} cores, "
+          f"{cpu['vector']})")
     print(f"{'shape':>8} {'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
           f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}"
           f" | {'peak':>7} {'target':>7}")

@@ -100,7 +100,7 @@ def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch)
     """The correction's linear system is regularised (flat sets have 6 dependent rows); its
     refinement step against the unregularised system brings the constraint to roundoff. Without
     it the residual grew with the plate (measured max |R - B| / spacing: 2.3e-12 / 2.6e-11 /
-    1.0e-10 / 5.6e-10 at 11 x 11 / 41 x 41 / 81 x 81 / 158 x 158), above the tolerance 1e-10
+    1.0e-10 / 5.6e-10 at 11 x 11 / 41 x 41 / 81 x 81 / 250 x 100), above the tolerance 1e-10
     that decides which particles need a correction; with it 8e-16 / 1.1e-14 / 3.7e-14 / 2.5e-13."""
     import sphshell.model as model
     found = []

@@ -476,7 +476,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
                        options=dict(SymmetricMode=True))
         lam = lu.solve(target)
         # one step of iterative refinement against S without eps: the regularisation alone
-        # left the integration constraint at |R - B| = 5.6e-10 spacings (plate 158 x 158;
+        # left the integration constraint at |R - B| = 5.6e-10 spacings (plate 250 x 100;
         # 3.6e-9 at 500 x 500), above tol; after it 2.5e-13 (more steps do not lower it)
         lam += lu.solve(target - (S @ lam - eps * lam))
         del lu, S
