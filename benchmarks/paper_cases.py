@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # benchmarks/, also when imported
 from calculix_column import calculix_row, format_row  # noqa: E402
-from sphshell_runs import cpu_description, run_with_summary  # noqa: E402
+from sphshell_runs import cpu_description, cpu_line, run_with_summary  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {
@@ -109,9 +109,7 @@ def main():
     if a.json:
         print(json.dumps(result, indent=2))
         return
-    cpu = result["cpu"]
-    print(f"CPU {cpu['model']} (family/model {cpu['family_model']}, {cpu['mhz']} MHz, "
-          f"{cpu['cores']} cores, {cpu['vector']})")
+    print(cpu_line(result["cpu"]))
     print(f"{'case':48s} {'cold (s)':>9s} {'warm (s)':>9s} {'solver (s)':>10s}")
     for name, r in rows.items():
         cold = f"{r['cold_total_s']:9.1f}" if r["cold_total_s"] else f"{'-':>9s}"

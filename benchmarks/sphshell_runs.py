@@ -38,6 +38,12 @@ def cpu_description() -> dict:
     return info
 
 
+def cpu_line(cpu: dict) -> str:
+    """cpu_description() as the benchmarks print it."""
+    return (f"CPU {cpu['model']} (family/model {cpu['family_model']}, {cpu['mhz']} MHz, "
+            f"{cpu['cores']} cores, {cpu['vector']})")
+
+
 def run_with_summary(case: Path):
     """(wall time in s, summary.json as a dict) of ``sphshell run CASE --quiet``, with this
     checkout's src/ first on the path; a failed run stops the benchmark with its stderr."""

@@ -71,7 +71,7 @@ from sphshell.material import ElasticMaterial
 from sphshell.model import model_from_geometry, release_freed_memory
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # benchmarks/, also imported
-from sphshell_runs import cpu_description  # noqa: E402
+from sphshell_runs import cpu_description, cpu_line  # noqa: E402
 
 STEEL = ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9)
 
@@ -317,11 +317,8 @@ def main(argv=None):
     if a.json:
         print(json.dumps(out, indent=2))
         return out
-    cpu = out["cpu"]
     print(f"explicit step cost, clamped flat plates and cylindrical panels; numba "
-          f"{numba.__version__}, {nmax} thread(s) available; CPU {cpu['model']} "
-          f"(family/model {cpu['family_model']}, {cpu['mhz']} MHz, {cpu['cores']} cores, "
-          f"{cpu['vector']})")
+          f"{numba.__version__}, {nmax} thread(s) available; {cpu_line(out['cpu'])}")
     print(f"{'shape':>8} {'N':>8} {'pairs':>9} {'steps':>6} | {'ns/pair/step':>12} {'':>8} | "
           f"{'particle-steps/s':>16} {'':>9} | {'us/particle-step':>16} {'':>8} | {'speedup':>7}"
           f" | {'peak':>7} {'target':>7}")
