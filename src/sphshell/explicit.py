@@ -264,7 +264,7 @@ class Mechanics:
         m = self.model
         nb = m.neighbours
         mat = m.material
-        return (nb.ptr, nb.idx, nb.rev, m.grad_weights, m.grad_weight_sums, m.to_local,
+        return (nb.ptr, nb.idx, nb.rev, nb.chunks, m.grad_weights, m.grad_weight_sums, m.to_local,
                 m.metric_ref, m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel,
                 m.h, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, self.density,
                 self.hourglass, self.hourglass_mode, self.viscosity, self.sound_speed)
@@ -758,7 +758,8 @@ class ExplicitSolver:
         nb, mat = m.neighbours, m.material
         st.t = kernels.advance(
             int(nsteps), self.dt, st.t, m.positions, m.normals, nb.ptr, nb.idx, nb.rev,
-            m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref, m.curvature_ref,
+            nb.chunks, m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref,
+            m.curvature_ref,
             m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
             mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
             mech.hourglass_mode, mech.viscosity, mech.sound_speed, float(s.normal_filter),

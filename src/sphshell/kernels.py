@@ -26,8 +26,13 @@ penalty acts on the checkerboard modes only. Its energy is stored (reported as h
 Artificial viscosity: the pairwise Monaghan-type term of Eq. (8), Pi_0ab of Eq. (10), acting
 along the current line between particles (momentum conserving, dissipative).
 
-All per-particle loops are gathers over symmetric neighbour lists (no scatter), so they run in
-parallel (prange) with results independent of the number of threads.
+The per-particle loops are gathers over symmetric neighbour lists, except the hourglass pass,
+which visits each pair once, from its lower particle, and adds to both ends (its e_ab, k_ab and
+viscous force are antisymmetric or symmetric in a and b, so the reverse pair's share is a sign
+change: half the pair arithmetic of the gather form). It runs in parallel over the chunks of
+NeighbourList.chunks, the even ones and then the odd ones, so that no two threads write to the
+same particle; the chunks depend on the lists only, so all loops give results independent of
+the number of threads.
 
 Performance notes. Each per-particle loop exists twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
@@ -43,7 +48,9 @@ converted to unsigned integers before they index an array, so that numba emits n
 negative-index wraparound code in the inner loops. In the hourglass pass the factors 2 and 1/2
 of the force and the energy are applied once per particle instead of once per pair (scaling by
 a power of two is exact, so the sums are unchanged), and the viscosity tests the sign of the
-approach velocity before it takes a square root. Rotations are composed with scalar 3x3
+approach velocity before it takes a square root. The rotation updates (Rodrigues' formula, the
+normal filter's arcsine) use Taylor series exact to rounding at the small angles of a time step
+instead of sqrt, sin, cos and asin. Rotations are composed with scalar 3x3
 products (no temporary arrays, no BLAS call per particle) and the constraint step uses scratch
 arrays allocated once per ``advance`` call. The per-particle loops are compiled with one
 "fast math" flag only, ``contract`` (FP_FLAGS): a * b + c may become a fused multiply-add, one
@@ -51,8 +58,8 @@ rounding instead of two (as C compilers do by default), which made the step abou
 (25 000 particles: 44 -> 34 ns per pair) and moves results by about 1e-11 relative. Nothing
 else: no reassociation, so the inner reductions keep their order and are not vectorised, and no
 assumption of finite values, so a diverging state still shows as NaN or inf. Memory: neighbour
-indices are int32, and the hourglass pass forms the reference pair coordinates (X_b - X_a in the bases [A1 A2 N] of a and
-of b) from the positions and the per-particle inverse bases instead of reading a stored
+indices are int32, and the hourglass pass forms the reference pair coordinates (X_b - X_a in
+the bases [A1 A2 N] of a and of b) from the positions and the per-particle inverse bases instead of reading a stored
 (npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
 k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
 behind the rest of the pair's work) and, for approaching pairs only, the kernel slope dW/dr of
@@ -83,6 +90,9 @@ _U = np.uint64  # unsigned indices: no negative-index wraparound code in the inn
 # fused multiply-add (one rounding for a * b + c) and nothing else of "fast math": no
 # reassociation, no assumption of finite values (module doc, performance notes)
 FP_FLAGS = {"contract"}
+# below these squared angles the rotation kernels use Taylor series exact to rounding
+SERIES_THETA2_MAX = 1e-2  # Rodrigues: th < 0.1
+ASIN_SERIES_S2_MAX = 1e-4  # the normal filter's arcsine: sin < 0.01
 
 
 def _twins(loop):
@@ -286,168 +296,216 @@ def normal_mismatch_weight(mode, t, rr):
     return 1.0 - min(1.0, t * t / (12.0 * rr)) if mode == 1 else 1.0
 
 
-def _hourglass_loop(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area, thick, E,
-                    nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg):
-    n = x.shape[0]
+def _hourglass_zero_loop(f_cons, f_visc, e_hg):
+    for a in prange(f_cons.shape[0]):
+        f_cons[a, 0] = f_cons[a, 1] = f_cons[a, 2] = 0.0
+        f_visc[a, 0] = f_visc[a, 1] = f_visc[a, 2] = 0.0
+        e_hg[a] = 0.0
+
+
+def _hourglass_chunks_loop(parity, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,
+                           hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x,
+                           P, S, f_cons, f_visc, e_hg):
     cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
     shear_ratio = shear_to_membrane_rigidity(kshear, nu)  # the chord penalty's rigidity
-    for a in prange(n):
-        fx = fy = fz = 0.0
-        vx = vy = vz = 0.0
-        p00 = p10 = p20 = p01 = p11 = p21 = 0.0
-        s0 = s1 = s2 = 0.0
-        energy = 0.0
-        xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
-        da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
-        va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
-        ta = thick[a]
-        ha = h[a]
-        Aa = area[a]
-        a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
-        a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
-        Xa0, Xa1, Xa2 = X[a, 0], X[a, 1], X[a, 2]
-        Ba00, Ba01, Ba02 = basis_inv[a, 0, 0], basis_inv[a, 0, 1], basis_inv[a, 0, 2]
-        Ba10, Ba11, Ba12 = basis_inv[a, 1, 0], basis_inv[a, 1, 1], basis_inv[a, 1, 2]
-        Ba20, Ba21, Ba22 = basis_inv[a, 2, 0], basis_inv[a, 2, 1], basis_inv[a, 2, 2]
-        for p in range(_U(ptr[a]), _U(ptr[a + 1])):
-            b = _U(idx[p])
-            dx0 = x[b, 0] - xa0
-            dx1 = x[b, 1] - xa1
-            dx2 = x[b, 2] - xa2
-            # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness and
-            # the kernel slope are formed from it (and the stored kernel W_ab), not stored
-            DX0 = X[b, 0] - Xa0
-            DX1 = X[b, 1] - Xa1
-            DX2 = X[b, 2] - Xa2
-            rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
-            tab = 0.5 * (ta + thick[b])
-            if c_hg > 0.0:
-                # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is the
-                # pair's coordinates, -r those of the reverse pair (Model.pair_coords)
-                c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
-                c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
-                c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
-                r0 = (basis_inv[b, 0, 0] * DX0 + basis_inv[b, 0, 1] * DX1
-                      + basis_inv[b, 0, 2] * DX2)
-                r1 = (basis_inv[b, 1, 0] * DX0 + basis_inv[b, 1, 1] * DX1
-                      + basis_inv[b, 1, 2] * DX2)
-                r2 = (basis_inv[b, 2, 0] * DX0 + basis_inv[b, 2, 1] * DX1
-                      + basis_inv[b, 2, 2] * DX2)
-                # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d
-                e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
-                                  + r0 * grad_x[b, 0, 0] + r1 * grad_x[b, 0, 1] + r2 * d[b, 0])
-                e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
-                                  + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
-                e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
-                                  + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
-                # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
-                k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
-                if hg_normal > 0.0:
-                    # normal part of e along m = (d_a + d_b)/2: scaled by the bending rigidity,
-                    # 1/2 k (|e|^2 - g (e.m)^2), g = 1 - min(1, t^2 / 12 r^2) ("bending"), or
-                    # removed (g = 1) and replaced by the chord's mismatch with the directors,
-                    # c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with the shear rigidity
-                    # ("director", hourglass_normal_energy); k e becomes k (e - g s m), s = e.m,
-                    # and m adds -k g s e to dPi/dd_a
-                    g = normal_mismatch_weight(hg_normal, tab, rr_ref)
-                    m0 = 0.5 * (da0 + d[b, 0])
-                    m1 = 0.5 * (da1 + d[b, 1])
-                    m2 = 0.5 * (da2 + d[b, 2])
-                    gs = g * (e0 * m0 + e1 * m1 + e2 * m2)
-                    s0 -= k * gs * e0
-                    s1 -= k * gs * e1
-                    s2 -= k * gs * e2
-                    ke0 = k * (e0 - gs * m0)
-                    ke1 = k * (e1 - gs * m1)
-                    ke2 = k * (e2 - gs * m2)
-                    if hg_normal == 2.0:
-                        kn = k * shear_ratio
-                        cn = (dx0 * m0 + dx1 * m1 + dx2 * m2) - 0.5 * (
-                            DX0 * (N0[a, 0] + N0[b, 0]) + DX1 * (N0[a, 1] + N0[b, 1])
-                            + DX2 * (N0[a, 2] + N0[b, 2]))
-                        fx += kn * cn * m0  # force on a (x 2 after the loop): k_n c m
-                        fy += kn * cn * m1
-                        fz += kn * cn * m2
-                        s0 += kn * cn * dx0  # dPi/dd_a, both ordered pairs: k_n c (x_b - x_a)
-                        s1 += kn * cn * dx1
-                        s2 += kn * cn * dx2
-                        energy += kn * cn * cn
-                else:
-                    ke0 = k * e0
-                    ke1 = k * e1
-                    ke2 = k * e2
-                # energy 1/2 k e.(e - g s m) and force 2 k (e - g s m): the factors 1/2 and 2 are
-                # applied after the loop (scaling by a power of two is exact, so the sums are
-                # the same)
-                energy += ke0 * e0 + ke1 * e1 + ke2 * e2
-                fx += ke0
-                fy += ke1
-                fz += ke2
-                p00 -= ke0 * c0
-                p10 -= ke1 * c0
-                p20 -= ke2 * c0
-                p01 -= ke0 * c1
-                p11 -= ke1 * c1
-                p21 -= ke2 * c1
-                s0 -= ke0 * c2
-                s1 -= ke1 * c2
-                s2 -= ke2 * c2
-            if mu_visc > 0.0:
-                w0 = va0 - v[b, 0]
-                w1 = va1 - v[b, 1]
-                w2 = va2 - v[b, 2]
-                # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx; only
-                # approaching pairs (theta < 0, i.e. wd > 0) are damped: tested before the sqrt
-                wd = w0 * dx0 + w1 * dx1 + w2 * dx2
-                if wd > 0.0:
-                    r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                    hab = 0.5 * (ha + h[b])
-                    u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
-                    inv_r = u * hab
-                    inv_h = u * r
-                    th = -wd * inv_r
-                    pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
-                    dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
-                    coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
-                    vx -= coefv * dx0  # pushes a away from b
-                    vy -= coefv * dx1
-                    vz -= coefv * dx2
-        f_cons[a, 0] = 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
-        f_cons[a, 1] = 2.0 * fy
-        f_cons[a, 2] = 2.0 * fz
-        f_visc[a, 0] = vx
-        f_visc[a, 1] = vy
-        f_visc[a, 2] = vz
-        e_hg[a] = 0.5 * energy
-        P[a, 0, 0] += p00
-        P[a, 1, 0] += p10
-        P[a, 2, 0] += p20
-        P[a, 0, 1] += p01
-        P[a, 1, 1] += p11
-        P[a, 2, 1] += p21
-        S[a, 0] += s0
-        S[a, 1] += s1
-        S[a, 2] += s2
+    # the chunks of one colour (parity): none writes to a particle another one writes to
+    for jc in prange((chunks.shape[0] - 1 - parity + 1) // 2):
+        c = 2 * jc + parity
+        for a in range(_U(chunks[c]), _U(chunks[c + 1])):
+            fx = fy = fz = 0.0
+            vx = vy = vz = 0.0
+            p00 = p10 = p20 = p01 = p11 = p21 = 0.0
+            s0 = s1 = s2 = 0.0
+            energy = 0.0
+            xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
+            da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
+            va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
+            ta = thick[a]
+            ha = h[a]
+            Aa = area[a]
+            a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
+            a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
+            Xa0, Xa1, Xa2 = X[a, 0], X[a, 1], X[a, 2]
+            Ba00, Ba01, Ba02 = basis_inv[a, 0, 0], basis_inv[a, 0, 1], basis_inv[a, 0, 2]
+            Ba10, Ba11, Ba12 = basis_inv[a, 1, 0], basis_inv[a, 1, 1], basis_inv[a, 1, 2]
+            Ba20, Ba21, Ba22 = basis_inv[a, 2, 0], basis_inv[a, 2, 1], basis_inv[a, 2, 2]
+            p0 = _U(ptr[a])
+            p1 = _U(ptr[a + 1])
+            while p0 < p1 and _U(idx[p0]) < a:  # the list is sorted: pairs b > a from p0 on
+                p0 += _U(1)
+            for p in range(p0, p1):
+                b = _U(idx[p])
+                dx0 = x[b, 0] - xa0
+                dx1 = x[b, 1] - xa1
+                dx2 = x[b, 2] - xa2
+                # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness
+                # and the kernel slope are formed from it (and the stored kernel W_ab)
+                DX0 = X[b, 0] - Xa0
+                DX1 = X[b, 1] - Xa1
+                DX2 = X[b, 2] - Xa2
+                rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
+                tab = 0.5 * (ta + thick[b])
+                if c_hg > 0.0:
+                    # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is
+                    # the pair's coordinates, -r those of the reverse pair (Model.pair_coords)
+                    c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
+                    c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
+                    c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
+                    r0 = (basis_inv[b, 0, 0] * DX0 + basis_inv[b, 0, 1] * DX1
+                          + basis_inv[b, 0, 2] * DX2)
+                    r1 = (basis_inv[b, 1, 0] * DX0 + basis_inv[b, 1, 1] * DX1
+                          + basis_inv[b, 1, 2] * DX2)
+                    r2 = (basis_inv[b, 2, 0] * DX0 + basis_inv[b, 2, 1] * DX1
+                          + basis_inv[b, 2, 2] * DX2)
+                    # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d;
+                    # e_ba = -e_ab (c and r swap and change sign)
+                    e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
+                                      + r0 * grad_x[b, 0, 0] + r1 * grad_x[b, 0, 1] + r2 * d[b, 0])
+                    e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
+                                      + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
+                    e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
+                                      + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
+                    # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
+                    k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
+                    q0 = q1 = q2 = 0.0  # dPi/dd, the part common to both ends
+                    u0 = u1 = u2 = 0.0  # force on a (x 2), -force on b (x 2): chord part
+                    qe = 0.0  # twice the pair's energy share of each end: chord part
+                    if hg_normal > 0.0:
+                        # normal part of e along m = (d_a + d_b)/2: scaled by the bending
+                        # rigidity, 1/2 k (|e|^2 - g (e.m)^2), g = 1 - min(1, t^2 / 12 r^2)
+                        # ("bending"), or removed (g = 1) and replaced by the chord's mismatch
+                        # with the directors, c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with
+                        # the shear rigidity ("director", hourglass_normal_energy); k e becomes
+                        # k (e - g s m), s = e.m, and m adds -k g s e to dPi/dd of both ends
+                        g = normal_mismatch_weight(hg_normal, tab, rr_ref)
+                        m0 = 0.5 * (da0 + d[b, 0])
+                        m1 = 0.5 * (da1 + d[b, 1])
+                        m2 = 0.5 * (da2 + d[b, 2])
+                        gs = g * (e0 * m0 + e1 * m1 + e2 * m2)
+                        q0 = -k * gs * e0
+                        q1 = -k * gs * e1
+                        q2 = -k * gs * e2
+                        ke0 = k * (e0 - gs * m0)
+                        ke1 = k * (e1 - gs * m1)
+                        ke2 = k * (e2 - gs * m2)
+                        if hg_normal == 2.0:
+                            kn = k * shear_ratio
+                            cn = (dx0 * m0 + dx1 * m1 + dx2 * m2) - 0.5 * (
+                                DX0 * (N0[a, 0] + N0[b, 0]) + DX1 * (N0[a, 1] + N0[b, 1])
+                                + DX2 * (N0[a, 2] + N0[b, 2]))
+                            knc = kn * cn
+                            u0 = knc * m0  # force on a (x 2 below): k_n c m; on b: -k_n c m
+                            u1 = knc * m1
+                            u2 = knc * m2
+                            q0 += knc * dx0  # dPi/dd of either end: k_n c (x_b - x_a)
+                            q1 += knc * dx1
+                            q2 += knc * dx2
+                            qe = knc * cn
+                    else:
+                        ke0 = k * e0
+                        ke1 = k * e1
+                        ke2 = k * e2
+                    # energy 1/2 k e.(e - g s m), half to each end; force 2 k (e - g s m) on a
+                    # and its opposite on b (the factors 2 and 1/2 of a's sums are applied after
+                    # the loop: scaling by a power of two is exact)
+                    qe += ke0 * e0 + ke1 * e1 + ke2 * e2
+                    u0 += ke0
+                    u1 += ke1
+                    u2 += ke2
+                    energy += qe
+                    fx += u0
+                    fy += u1
+                    fz += u2
+                    p00 -= ke0 * c0
+                    p10 -= ke1 * c0
+                    p20 -= ke2 * c0
+                    p01 -= ke0 * c1
+                    p11 -= ke1 * c1
+                    p21 -= ke2 * c1
+                    s0 += q0 - ke0 * c2
+                    s1 += q1 - ke1 * c2
+                    s2 += q2 - ke2 * c2
+                    # the reverse pair (b, a): its coordinates are -r, its e and k e are -e, -k e
+                    e_hg[b] += 0.5 * qe
+                    f_cons[b, 0] -= u0 + u0
+                    f_cons[b, 1] -= u1 + u1
+                    f_cons[b, 2] -= u2 + u2
+                    P[b, 0, 0] -= ke0 * r0
+                    P[b, 1, 0] -= ke1 * r0
+                    P[b, 2, 0] -= ke2 * r0
+                    P[b, 0, 1] -= ke0 * r1
+                    P[b, 1, 1] -= ke1 * r1
+                    P[b, 2, 1] -= ke2 * r1
+                    S[b, 0] += q0 - ke0 * r2
+                    S[b, 1] += q1 - ke1 * r2
+                    S[b, 2] += q2 - ke2 * r2
+                if mu_visc > 0.0:
+                    w0 = va0 - v[b, 0]
+                    w1 = va1 - v[b, 1]
+                    w2 = va2 - v[b, 2]
+                    # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx; only
+                    # approaching pairs (theta < 0, i.e. wd > 0) are damped: tested before the
+                    # sqrt
+                    wd = w0 * dx0 + w1 * dx1 + w2 * dx2
+                    if wd > 0.0:
+                        r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+                        hab = 0.5 * (ha + h[b])
+                        u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
+                        inv_r = u * hab
+                        inv_h = u * r
+                        th = -wd * inv_r
+                        pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
+                        dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
+                        coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
+                        vx -= coefv * dx0  # pushes a away from b, and b away from a
+                        vy -= coefv * dx1
+                        vz -= coefv * dx2
+                        f_visc[b, 0] += coefv * dx0
+                        f_visc[b, 1] += coefv * dx1
+                        f_visc[b, 2] += coefv * dx2
+            f_cons[a, 0] += 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
+            f_cons[a, 1] += 2.0 * fy
+            f_cons[a, 2] += 2.0 * fz
+            f_visc[a, 0] += vx
+            f_visc[a, 1] += vy
+            f_visc[a, 2] += vz
+            e_hg[a] += 0.5 * energy
+            P[a, 0, 0] += p00
+            P[a, 1, 0] += p10
+            P[a, 2, 0] += p20
+            P[a, 0, 1] += p01
+            P[a, 1, 1] += p11
+            P[a, 2, 1] += p21
+            S[a, 0] += s0
+            S[a, 1] += s1
+            S[a, 2] += s2
 
 
-_hourglass_parallel, _hourglass_serial = _twins(_hourglass_loop)
-_hourglass_pass = _hourglass_serial  # the loop a pass calls; rebound per chain by _variants
+_hourglass_zero_parallel, _hourglass_zero_serial = _twins(_hourglass_zero_loop)
+_hourglass_parallel, _hourglass_serial = _twins(_hourglass_chunks_loop)
+_hourglass_zero = _hourglass_zero_serial  # the loops a pass calls; rebound per chain by _variants
+_hourglass_pass = _hourglass_serial
 
 
-def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
-                                area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
-                                f_cons, f_visc, e_hg):
+def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, chunks, basis_inv, wk, h, c_hg,
+                                hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound,
+                                grad_x, P, S, f_cons, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
     The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
     viscosity are formed pair by pair from the reference positions, the smoothing lengths and
     the stored kernel values wk (one division per pair, none per approaching pair beyond the
     viscosity's own), not read from per-pair arrays."""
-    _hourglass_pass(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area, thick, E,
-                    nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    _hourglass_zero(f_cons, f_visc, e_hg)
+    for parity in range(2):
+        _hourglass_pass(parity, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,
+                        hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P,
+                        S, f_cons, f_visc, e_hg)
 
 
 _hourglass_and_viscosity = _variants(_hourglass_and_viscosity_py,
+                                     _hourglass_zero=(_hourglass_zero_parallel,
+                                                      _hourglass_zero_serial),
                                      _hourglass_pass=(_hourglass_parallel, _hourglass_serial))
 hourglass_and_viscosity = _by_threads(_hourglass_and_viscosity, "hourglass_and_viscosity",
                                       _hourglass_and_viscosity_py.__doc__)
@@ -501,18 +559,37 @@ gather_forces = _by_threads(_gather_forces, "gather_forces", _gather_forces_py._
 # --------------------------------------------------------------------------------------------
 @njit(cache=True, inline="always")
 def _rodrigues_entries(t0, t1, t2):
-    """Entries R00, R01, R02, R10, ..., R22 of the rotation of vector t (Eq. 25, Rodrigues)."""
+    """Entries R00, R01, R02, R10, ..., R22 of the rotation of vector t (Eq. 25, Rodrigues).
+
+    sin(th)/th and (1 - cos th)/th^2 come from their Taylor series in th^2 below th = 0.1,
+    where the first omitted terms (th^10 / 11! and th^10 / 12!, below 2.5e-18 relative) are
+    under the rounding of a double: the rotation increment of a time step is far below that,
+    and the series costs a few multiply-adds where sqrt, sin and cos cost about a hundred
+    cycles per particle and step."""
     th2 = t0 * t0 + t1 * t1 + t2 * t2
-    th = math.sqrt(th2)
-    if th < 1e-8:
-        s = 1.0 - th2 / 6.0
-        c = 0.5 - th2 / 24.0
+    if th2 < SERIES_THETA2_MAX:
+        s = 1.0 + th2 * (-1.0 / 6.0 + th2 * (1.0 / 120.0 + th2 * (-1.0 / 5040.0
+                                                               + th2 * (1.0 / 362880.0))))
+        c = 0.5 + th2 * (-1.0 / 24.0 + th2 * (1.0 / 720.0 + th2 * (-1.0 / 40320.0
+                                                               + th2 * (1.0 / 3628800.0))))
     else:
+        th = math.sqrt(th2)
         s = math.sin(th) / th
         c = (1.0 - math.cos(th)) / th2
     return (1.0 - c * (t1 * t1 + t2 * t2), -s * t2 + c * t0 * t1, s * t1 + c * t0 * t2,
             s * t2 + c * t0 * t1, 1.0 - c * (t0 * t0 + t2 * t2), -s * t0 + c * t1 * t2,
             -s * t1 + c * t0 * t2, s * t0 + c * t1 * t2, 1.0 - c * (t0 * t0 + t1 * t1))
+
+
+@njit(cache=True, inline="always")
+def asin_ratio(s2):
+    """asin(s) / s of s = sqrt(s2), s clipped to 1: its Taylor series in s^2 below s = 0.01
+    (the first omitted term, 63 s^10 / 2816, is below 1e-21 relative), else asin itself."""
+    if s2 < ASIN_SERIES_S2_MAX:
+        return 1.0 + s2 * (1.0 / 6.0 + s2 * (3.0 / 40.0 + s2 * (5.0 / 112.0
+                                                             + s2 * (35.0 / 1152.0))))
+    sn = math.sqrt(s2)
+    return math.asin(min(1.0, sn)) / sn
 
 
 @njit(cache=True, inline="always")
@@ -593,16 +670,16 @@ def amplitude(kind, ptr, tt, vv, i, t):
     return vv[j] + (vv[j + 1] - vv[j]) * s
 
 
-def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
+def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                         shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
                         hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
                         energy, f_visc, e_hg, f_cons, tau):
     """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
     strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
                            E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area,
-                            thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons,
-                            f_visc, e_hg)
+    hourglass_and_viscosity(x, v, d, X, N0, ptr, idx, chunks, basis_inv, wk, h, c_hg, hg_normal,
+                            area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
+                            f_cons, f_visc, e_hg)
     gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
 
 
@@ -732,11 +809,11 @@ def _filter_rotate_loop(rot_free, N0, R, d, d_filtered, tau, work):
         c0 = d[a, 1] * d_filtered[a, 2] - d[a, 2] * d_filtered[a, 1]
         c1 = d[a, 2] * d_filtered[a, 0] - d[a, 0] * d_filtered[a, 2]
         c2 = d[a, 0] * d_filtered[a, 1] - d[a, 1] * d_filtered[a, 0]
-        sn = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
-        if sn < 1e-15:
+        sn2 = c0 * c0 + c1 * c1 + c2 * c2
+        if sn2 < 1e-30:
             continue
-        ang = math.asin(min(1.0, sn))
-        t0, t1, t2 = ang * c0 / sn, ang * c1 / sn, ang * c2 / sn
+        f = asin_ratio(sn2)  # angle / sin(angle): the rotation vector turning d onto d_f
+        t0, t1, t2 = f * c0, f * c1, f * c2
         work[a] = tau[a, 0] * t0 + tau[a, 1] * t1 + tau[a, 2] * t2
         n00, n01, n02, n10, n11, n12, n20, n21, n22 = _rotated(
             t0, t1, t2, R[a, 0, 0], R[a, 0, 1], R[a, 0, 2], R[a, 1, 0], R[a, 1, 1], R[a, 1, 2],
@@ -884,7 +961,8 @@ _energy_parallel, _energy_serial = _twins(_energy_loop)
 _energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _variants
 
 
-def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref, shear_ref,
+def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+                shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
                 hg_normal, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
                 x, v, R, d, omega,
@@ -950,7 +1028,7 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, cur
                            tau, work)
             acc[3] += np.sum(work)
         t += dt
-        internal_forces(x, v, d, X, N0, ptr, idx, rev, G, gsum, K, metric_ref, curv_ref,
+        internal_forces(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                         shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
                         hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
                         energy, f_visc, e_hg, f_cons, tau)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 from numba import njit
@@ -31,6 +32,9 @@ INDEX = np.int32  # dtype of idx and rev
 PAIR_BLOCK = 1 << 16
 MIN_PAIR_BLOCK = 1 << 11
 BLOCK_FRACTION = 16
+# particles per chunk of the half-pair passes at least (NeighbourList.chunks); most chunks are
+# sized by the lists' bandwidth instead (about two grid rows of a generated surface)
+CHUNK_TARGET = 128
 
 
 @dataclass(frozen=True)
@@ -49,6 +53,23 @@ class NeighbourList:
     def owner(self) -> np.ndarray:
         """(npairs,) int64 particle a of pair p (computed on demand, not stored)."""
         return np.repeat(np.arange(len(self.ptr) - 1, dtype=np.int64), self.counts)
+
+    @cached_property
+    def chunks(self) -> np.ndarray:
+        """(nchunks + 1,) int64 boundaries of consecutive particle ranges such that every pair
+        (a, b) with b > a has b in the chunk of a or in the next one.
+
+        A pass that visits each pair once, from its lower particle, and adds to both ends
+        (the hourglass pass) then runs the even chunks in parallel and then the odd ones: two
+        chunks of one colour never write to the same particle. The boundaries depend on the
+        lists only (at least CHUNK_TARGET particles per chunk, more where the lists' bandwidth
+        asks for it), never on the thread count, so such a pass does the same arithmetic in
+        the same order on any number of threads. Lists of a poorly ordered model (bandwidth
+        near n) give a single chunk: the pass is then serial.
+        """
+        out = np.empty((len(self.ptr) - 1) // CHUNK_TARGET + 2, dtype=np.int64)
+        m = _two_colour_chunks(self.ptr, self.idx, CHUNK_TARGET, out)
+        return out[:m].copy()
 
     def with_reverse(self) -> "NeighbourList":
         """The same lists with ``rev`` (the reverse-pair positions) computed."""
@@ -140,6 +161,29 @@ def _lists(X, h, support, key, order, skey, dims, ptr, idx, fill):
                 idx[q + 1] = v
         else:
             ptr[a + 1] = cnt
+
+
+@njit(cache=True)
+def _two_colour_chunks(ptr, idx, target, out):
+    """Greedy boundaries s_0 = 0 < s_1 < ... < s_m = n of NeighbourList.chunks:
+    s_(j+1) = min(n, max(s_j + target, 1 + largest neighbour of the particles before s_j)),
+    so that the chunk [s_(j-1), s_j) reaches at most into [s_j, s_(j+1)) (lists sorted: the
+    largest neighbour of a is its list's last entry). Returns m + 1, the boundaries in out."""
+    n = ptr.shape[0] - 1
+    out[0] = 0
+    m = 1
+    s = 0
+    scanned = 0  # particles whose largest neighbour is in reach
+    reach = 0  # 1 + largest neighbour of the particles before scanned
+    while s < n:
+        while scanned < s:
+            if ptr[scanned + 1] > ptr[scanned]:
+                reach = max(reach, np.int64(idx[ptr[scanned + 1] - 1]) + 1)
+            scanned += 1
+        s = min(n, max(s + target, reach))
+        out[m] = s
+        m += 1
+    return m
 
 
 @njit(cache=True)
