@@ -6,7 +6,7 @@ import meshio
 import numpy as np
 import pytest
 
-from sphshell.geometry import arch_strip, cylindrical_panel, spherical_cap
+from sphshell.geometry import arch_strip, cylindrical_panel, rectangular_plate, spherical_cap
 from sphshell.mesh import read_surface_mesh, write_quad_mesh
 
 # A 2 x 1 m plate of 2 x 2 S4R quads (nodes 1..9, non-contiguous labels via node 100, an
@@ -353,3 +353,44 @@ def test_write_quad_mesh_2d_points(tmp_path):
     g = read_surface_mesh(path)
     assert g.areas.sum() == pytest.approx(1.0)
     np.testing.assert_array_equal(g.sets["left"], [0, 3])
+
+
+def test_a_scrambled_node_order_is_renumbered_banded(tmp_path):
+    """A 80 x 60 plate (4 800 nodes) written with its nodes in random order reads back in
+    reverse Cuthill-McKee order: node_map maps it to the file, the sets follow, and the
+    neighbour lists are banded enough for many chunks of the parallel hourglass pass."""
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_geometry
+    from sphshell.neighbours import PARALLEL_FROM
+
+    nx, ny = 80, 60
+    assert nx * ny >= PARALLEL_FROM
+    p = rectangular_plate(79.0, 59.0, nx, ny)
+    perm = np.random.default_rng(5).permutation(nx * ny)  # file node k is grid node perm[k]
+    where = np.empty_like(perm)
+    where[perm] = np.arange(len(perm))
+    path = tmp_path / "scrambled.inp"
+    write_quad_mesh(path, p.positions[perm], where[p.cells[0][1]],
+                    {"x0": where[p.sets["x0"]]})
+    g, node_map = read_surface_mesh(path, return_node_map=True)
+    assert sorted(node_map) == list(range(nx * ny)) and not np.array_equal(node_map,
+                                                                           np.arange(nx * ny))
+    np.testing.assert_array_equal(g.positions, p.positions[perm][node_map])
+    np.testing.assert_allclose(np.sort(g.positions[g.sets["x0"], 1]), np.arange(60.0))
+    np.testing.assert_allclose(g.positions[g.sets["x0"], 0], 0.0)
+    m = model_from_geometry(g, 1.0, ElasticMaterial(210000.0, 0.3, 7.85e-9))
+    assert len(m.neighbours.chunks) - 1 >= 10
+    # in the file's order the lists are not banded: one chunk, a serial hourglass pass
+    from sphshell.neighbours import find_neighbours
+    assert len(find_neighbours(p.positions[perm], m.h[np.argsort(node_map)]).chunks) - 1 <= 2
+
+
+def test_a_model_in_an_unbanded_order_is_warned_about():
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_arrays
+
+    p = rectangular_plate(79.0, 59.0, 80, 60)
+    perm = np.random.default_rng(5).permutation(len(p.positions))
+    with pytest.warns(UserWarning, match="not banded"):
+        model_from_arrays(p.positions[perm], p.normals[perm], p.areas[perm], 1.0,
+                          ElasticMaterial(210000.0, 0.3, 7.85e-9), spacing=p.spacing[perm])

@@ -58,6 +58,7 @@ from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
 from .material import membrane_stiffness
 from .model import Model, release_freed_memory, symmetric_tensors
+from .neighbours import PARALLEL_FROM
 
 ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
                 "damping_dissipation", "filter_dissipation", "kinetic_damping_removed",
@@ -195,8 +196,7 @@ def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
 
 
 RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate
-SERIAL_BELOW = 4000  # particles: below, one thread (2 threads: 1.65x faster at N = 250 on a quiet
-# machine, but up to 10x slower when another process holds the second core)
+SERIAL_BELOW = PARALLEL_FROM  # particles: below, one thread (neighbours.PARALLEL_FROM)
 
 
 def default_threads(n: int) -> int:

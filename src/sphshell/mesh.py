@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .geometry import SurfaceGeometry, cell_area_vectors, nodal_areas, particle_spacing
+from .neighbours import PARALLEL_FROM
 
 # Surface cell types and the number of corner nodes kept (meshio orders corners first).
 _SURFACE_CORNERS = {"triangle": 3, "triangle6": 3, "triangle7": 3,
@@ -102,8 +103,14 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
     not surface cells, but still serve to define named sets. A quad with one repeated node
     (a collapsed quad) becomes a triangle; cells with fewer than 3 distinct nodes are dropped.
     Nodes not used by any kept cell (mid-side nodes, reference nodes, geometry points) are
-    dropped and the rest renumbered in their file order: particle k is meshio point
-    node_map[k].
+    dropped and the rest renumbered: particle k is meshio point node_map[k]. The particles
+    keep the file's order unless the mesh has at least PARALLEL_FROM (4 000) of them, the size
+    from which the time loop runs on all threads, and the file order's bandwidth (the largest
+    index difference of two nodes of a cell) exceeds twice that of the reverse Cuthill-McKee
+    order of the cell graph; then they follow the latter (:func:`banded_node_order`). Mesh generators often number boundary nodes
+    first, which puts neighbours at opposite ends of the arrays: the time loop's hourglass pass
+    then finds a single chunk of NeighbourList.chunks and runs on one thread, and the gathers
+    lose their cache locality.
 
     Orientation: a cell's normal follows the right-hand rule of its node order. With
     orient=True (default) the cells of each connected part are made consistent with the
@@ -194,7 +201,7 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
             warnings.warn(f"{path}: flipped {n_flipped} of {len(rows)} cells to make the "
                           "orientation consistent")
 
-    node_map = np.unique(np.concatenate(rows))
+    node_map = banded_node_order(np.unique(np.concatenate(rows)), rows)
     new_index = np.full(len(points), -1, dtype=np.intp)
     new_index[node_map] = np.arange(len(node_map))
     pos = points[node_map]
@@ -246,6 +253,44 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
     geom = SurfaceGeometry(pos, normals, nodal_areas(pos, cells), tangents, cells, sets,
                            particle_spacing(pos, cells))
     return (geom, node_map) if return_node_map else geom
+
+
+def _cells_by_size(rows) -> list[np.ndarray]:
+    """The cells' node rows stacked into one (m, k) array per node count k."""
+    groups: dict[int, list] = {}
+    for r in rows:
+        groups.setdefault(len(r), []).append(r)
+    return [np.array(g, dtype=np.int64) for g in groups.values()]
+
+
+def _bandwidth(blocks, rank) -> int:
+    """Largest |rank[i] - rank[j]| over the node pairs of the cells."""
+    return max(int(np.max(np.ptp(rank[b], axis=1))) for b in blocks)
+
+
+def banded_node_order(nodes: np.ndarray, rows) -> np.ndarray:
+    """The nodes (sorted meshio point numbers) in file order, or, for PARALLEL_FROM nodes or
+    more, in reverse Cuthill-McKee order of the cell graph (two nodes adjacent when they share
+    a cell) where the file order's bandwidth is more than twice the latter's."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import reverse_cuthill_mckee
+
+    n = len(nodes)
+    if n < max(PARALLEL_FROM, 3):
+        return nodes
+    rank = np.zeros(int(nodes.max()) + 1, dtype=np.int64)  # meshio point -> file position
+    rank[nodes] = np.arange(n)
+    blocks = [rank[b] for b in _cells_by_size(rows)]
+    i = np.concatenate([np.repeat(b, b.shape[1], axis=1).ravel() for b in blocks])
+    j = np.concatenate([np.tile(b, (1, b.shape[1])).ravel() for b in blocks])
+    graph = coo_matrix((np.ones(len(i), np.int8), (i, j)), shape=(n, n)).tocsr()
+    order = reverse_cuthill_mckee(graph, symmetric_mode=True)
+    position = np.empty(n, dtype=np.int64)  # file position -> reverse Cuthill-McKee position
+    position[order] = np.arange(n)
+    identity = np.arange(n)
+    if _bandwidth(blocks, identity) > 2 * _bandwidth(blocks, position):
+        return nodes[order]
+    return nodes
 
 
 def _named_sets(m, new_index: np.ndarray) -> dict:

@@ -31,6 +31,7 @@ and the properties below recompute on demand.
 from __future__ import annotations
 
 import ctypes
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,12 +41,13 @@ import scipy.sparse.linalg as spla
 from .geometry import SurfaceGeometry
 from .kernel import cubic_spline_array, cubic_spline_derivative_array
 from .material import ElasticMaterial
-from .neighbours import INDEX, NeighbourList, find_neighbours
+from .neighbours import INDEX, PARALLEL_FROM, NeighbourList, find_neighbours
 
 DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
 INTEGRATION_TOLERANCE = 1e-10  # |R_b - B_b| / spacing_b below which a particle needs no correction
 FLAT_LIMIT = 1e-2  # largest h |grad N| of a model whose weights get the integration correction
+POOR_ORDER_CHUNKS = 4  # fewer chunks of NeighbourList.chunks in a parallel-sized model: warned
 DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
@@ -634,6 +636,12 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         release_freed_memory()  # the factorisation's freed heap, before what follows allocates
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
     nb = nb.with_reverse()  # 4 B per pair that the weights' set-up above did not hold
+    if n >= PARALLEL_FROM and len(nb.chunks) - 1 < POOR_ORDER_CHUNKS:
+        warnings.warn(f"{source}: the particle order is not banded (neighbours up to "
+                      f"{int(np.max(np.abs(nb.idx - nb.owner)))} indices apart in {n}): the "
+                      "time loop's hourglass pass runs on one thread and the neighbour passes "
+                      "lose cache locality; number the particles along the surface (the mesh "
+                      "reader does: reverse Cuthill-McKee)", stacklevel=2)
     W = np.empty(len(nb.idx))
     for pairs, a, b in nb.blocks():
         W[pairs] = cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1), 0.5 * (h[a] + h[b]))

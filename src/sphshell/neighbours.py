@@ -35,6 +35,10 @@ BLOCK_FRACTION = 16
 # particles per chunk of the half-pair passes at least (NeighbourList.chunks); most chunks are
 # sized by the lists' bandwidth instead (about two grid rows of a generated surface)
 CHUNK_TARGET = 128
+# particles from which the time loop runs on all threads (explicit.default_threads): below, one
+# thread (2 threads: 1.65x faster at N = 250 on a quiet machine, but up to 10x slower when
+# another process holds the second core); the mesh reader keeps a file's node order below it
+PARALLEL_FROM = 4000
 
 
 @dataclass(frozen=True)
