@@ -114,3 +114,27 @@ def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch)
     monkeypatch.setattr(model, "integration_consistent_weights", spy)
     model_from_geometry(rectangular_plate(40.0, 40.0, 81, 81), 1.0, STEEL)
     assert len(found) == 1 and found[0] < 1e-12
+
+
+def test_the_correction_system_is_formed_and_solved_block_by_block():
+    """S = C diag(w) C^T by column blocks equals the one-product form; a singular, consistent,
+    block-diagonal system (S held as S + eps I) is solved component by component to roundoff
+    against S without eps."""
+    import scipy.sparse as sp
+
+    from sphshell.model import _solve_by_components, _weighted_gram
+
+    rng = np.random.default_rng(2)
+    C = sp.random(300, 900, density=0.01, random_state=3, format="csr")
+    C = sp.block_diag([C, C[:200]], format="csr")  # two components in S's graph
+    w = rng.uniform(0.5, 2.0, C.shape[1])
+    S = _weighted_gram(C, w, blocks=7)
+    ref = (C @ sp.diags(w) @ C.T).tocsc()
+    assert abs(S - ref).max() < 1e-14 * abs(ref).max()
+    keep = np.flatnonzero(np.asarray(abs(S).sum(axis=1)).ravel() > 0)  # rows that occur
+    S = S[keep][:, keep].tocsc()
+    target = S @ rng.standard_normal(S.shape[0])  # consistent: in the range of S
+    eps = 1e-12 * S.diagonal().max()
+    S.setdiag(S.diagonal() + eps)
+    lam = _solve_by_components(S, target, eps)
+    assert np.max(np.abs(S @ lam - eps * lam - target)) < 1e-11 * np.max(np.abs(target))

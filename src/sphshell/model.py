@@ -48,6 +48,7 @@ DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consi
 INTEGRATION_TOLERANCE = 1e-10  # |R_b - B_b| / spacing_b below which a particle needs no correction
 FLAT_LIMIT = 1e-2  # largest h |grad N| of a model whose weights get the integration correction
 POOR_ORDER_CHUNKS = 4  # fewer chunks of NeighbourList.chunks in a parallel-sized model: warned
+GRAM_BLOCKS = 8  # column blocks of the integration correction's S = C W C^T (peak memory)
 DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
@@ -463,7 +464,7 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     pb, kb = np.divmod(used[integ] - base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
     del res, integ, pb, kb  # not needed past the target (16 B per particle less)
-    S = (C @ sp.diags(pair_weights()) @ C.T).tocsc()
+    S = _weighted_gram(C, pair_weights())
     del C  # assembled again for the update, after the factors are gone (peak memory)
     # hand C's freed assembly back before the factors allocate (they are mmap'ed and do not
     # reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
@@ -471,17 +472,8 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
         eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
         S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
-        # S is symmetric positive (semi)definite: minimum degree on S + S^T and diagonal
-        # pivots (about 3x less fill than spsolve's COLAMD here: 0.12 s and 0.9 kB per
-        # particle instead of 0.41 s and 3.9 kB on a 250 x 100 plate)
-        lu = spla.splu(S, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                       options=dict(SymmetricMode=True))
-        lam = lu.solve(target)
-        # one step of iterative refinement against S without eps: the regularisation alone
-        # left the integration constraint at |R - B| = 5.6e-10 spacings (plate 250 x 100;
-        # 3.6e-9 at 500 x 500), above tol; after it 2.5e-13 (more steps do not lower it)
-        lam += lu.solve(target - (S @ lam - eps * lam))
-        del lu, S
+        lam = _solve_by_components(S, target, eps)
+        del S
     else:
         d = S.diagonal()
         lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
@@ -494,6 +486,53 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     Gn[active()[0]] += dG
     del dG
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
+
+
+def _weighted_gram(C, w, blocks: int = GRAM_BLOCKS):
+    """S = C diag(w) C^T (CSC), by blocks of columns S[:, J] = C (C[J] diag(w))^T: the sparse
+    product's work arrays are of one block's size and neither C diag(w) nor a CSR copy of C^T
+    is formed (plate 250 x 100: peak 1.71 -> 1.4 kB per particle while S is formed)."""
+    m = C.shape[0]
+    cuts = np.linspace(0, m, min(blocks, max(m, 1)) + 1).astype(np.int64)
+    W = sp.diags(w)
+    parts = []
+    for j0, j1 in zip(cuts[:-1], cuts[1:]):
+        parts.append((C @ (C[j0:j1] @ W).T).tocsc())
+    S = sp.hstack(parts, format="csc")
+    del parts
+    S.sort_indices()
+    return S
+
+
+def _solve_by_components(S, target, eps):
+    """lam with (S - eps I) lam = target, S symmetric positive (semi)definite held as
+    S + eps I, solved one connected component of S's graph at a time: a flat particle set's
+    two tangent directions never meet in the constraints (S is block diagonal, plate 250 x 100:
+    two blocks of 11 504 rows), so only one block's factors are held at a time (peak memory).
+
+    Per block: minimum degree on S + S^T and diagonal pivots (about 3x less fill than
+    spsolve's COLAMD here: 0.12 s and 0.9 kB per particle instead of 0.41 s and 3.9 kB on a
+    250 x 100 plate), then one step of iterative refinement against S without eps: the
+    regularisation alone left the integration constraint at |R - B| = 5.6e-10 spacings
+    (plate 250 x 100; 3.6e-9 at 500 x 500), above the tolerance; after it 2.5e-13 (more steps
+    do not lower it)."""
+    from scipy.sparse.csgraph import connected_components
+
+    count, labels = connected_components(S, directed=False)
+    lam = np.zeros(len(target))
+    for c in range(count):
+        rows = np.flatnonzero(labels == c)
+        block = S[rows][:, rows].tocsc() if count > 1 else S
+        lu = spla.splu(block, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                       options=dict(SymmetricMode=True))
+        del block
+        part = lu.solve(target[rows])
+        lam[rows] = part
+        # the residual of the block, from S itself (the blocks do not couple)
+        part += lu.solve(target[rows] - (S @ lam - eps * lam)[rows])
+        lam[rows] = part
+        del lu
+    return lam
 
 
 def reference_gradients(X, N, G, nb: NeighbourList):
