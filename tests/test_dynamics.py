@@ -158,17 +158,21 @@ def test_energy_balance_of_a_loaded_plate(steel):
     assert e.relative_balance_error < 1e-3
 
 
-def test_serial_and_parallel_kernels_give_identical_steps():
+@pytest.mark.parametrize("nx, ny, steps", [(26, 3, 200), (200, 6, 60)])
+def test_serial_and_parallel_kernels_give_identical_steps(nx, ny, steps):
     """The serial and the parallel compilations of the time loop do the same arithmetic per
-    particle, so a run is bit-identical on one thread and on two."""
+    particle, so a run is bit-identical on one thread and on two (the 200 x 6 column has 7
+    chunks for the half-pair hourglass pass, both colours in parallel)."""
     import numba
     from sphshell.cases import ColumnCase, euler_column
     states = []
     for threads in (1, 2):
-        sv = euler_column(ColumnCase(nx=26, ny=3), threads=threads)
+        sv = euler_column(ColumnCase(nx=nx, ny=ny), threads=threads)
+        if nx == 200:
+            assert len(sv.model.neighbours.chunks) - 1 >= 6
         saved = numba.get_num_threads()
         try:
-            sv.step(200)
+            sv.step(steps)
         finally:
             numba.set_num_threads(saved)
         states.append((sv.state.x.copy(), sv.state.d.copy(), sv.ws.f_cons.copy(),

@@ -296,3 +296,23 @@ def test_spherical_cap_beyond_hemisphere():
 def test_bad_input(call):
     with pytest.raises(ValueError):
         call()
+
+
+def test_closed_annulus_is_stored_banded():
+    """The closed ring's node lines are interleaved from both ends (line k/2 at even k,
+    n_circ - 1 - (k-1)/2 at odd k), so its neighbour lists are banded: many chunks for the
+    parallel hourglass pass, and no warning."""
+    import warnings
+
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_geometry
+    n_r, n_c = 40, 150
+    g = annular_plate(10.0, 50.0, n_r, n_c)
+    theta = np.mod(np.arctan2(g.positions[::n_r, 1], g.positions[::n_r, 0]), 2 * np.pi)
+    k = np.arange(n_c)
+    line = np.where(k % 2 == 0, k // 2, n_c - 1 - k // 2)
+    np.testing.assert_allclose(theta, 2 * np.pi * line / n_c, atol=1e-12)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        m = model_from_geometry(g, 1.0, ElasticMaterial(210000.0, 0.3, 7.85e-9))
+    assert len(m.neighbours.chunks) - 1 >= 10

@@ -378,6 +378,21 @@ def test_a_scrambled_node_order_is_renumbered_banded(tmp_path):
     np.testing.assert_array_equal(g.positions, p.positions[perm][node_map])
     np.testing.assert_allclose(np.sort(g.positions[g.sets["x0"], 1]), np.arange(60.0))
     np.testing.assert_allclose(g.positions[g.sets["x0"], 0], 0.0)
+    # every node is kept, so a particle's place in the file's node order is its file node
+    np.testing.assert_array_equal(g.file_order, node_map)
+    # the sets list their particles in the file's node order ("index within the set")
+    np.testing.assert_array_equal(node_map[g.sets["x0"]], np.sort(where[p.sets["x0"]]))
+    # a CSV imperfection's rows are in the file's node order
+    import types
+
+    from sphshell.build import apply_imperfections
+    from sphshell.case import ImperfectionSpec
+    rows = np.zeros((nx * ny, 3))
+    rows[:, 2] = 1e-3 * np.arange(nx * ny)  # dz = 1e-3 x file node number
+    np.savetxt(tmp_path / "imp.csv", rows, delimiter=",")
+    case = types.SimpleNamespace(imperfections=[ImperfectionSpec(type="file", file="imp.csv")])
+    g2 = apply_imperfections(case, g, tmp_path / "case.toml")
+    np.testing.assert_allclose(g2.positions[:, 2], 1e-3 * node_map, atol=1e-12)
     m = model_from_geometry(g, 1.0, ElasticMaterial(210000.0, 0.3, 7.85e-9))
     assert len(m.neighbours.chunks) - 1 >= 10
     # in the file's order the lists are not banded: one chunk, a serial hourglass pass

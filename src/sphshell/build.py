@@ -147,6 +147,8 @@ def apply_imperfections(case: Case, g: geo.SurfaceGeometry, file: Path):
             if shape.shape != (len(X), 3):
                 raise CaseError(file, key + ".file", f"expected {len(X)} rows of dx, dy, dz, "
                                 f"got an array of shape {shape.shape}")
+            if g.file_order is not None:  # rows in the mesh file's node order
+                shape = shape[g.file_order]
             total += imp.amplitude * shape
             continue
         if imp.type == "mode":
@@ -164,7 +166,8 @@ def apply_imperfections(case: Case, g: geo.SurfaceGeometry, file: Path):
         total += imp.amplitude * s[:, None] * direction
     new = X + total
     normals = _normals_after(g, new)
-    return geo.SurfaceGeometry(new, normals, g.areas, g.tangents, g.cells, g.sets, g.spacing)
+    return geo.SurfaceGeometry(new, normals, g.areas, g.tangents, g.cells, g.sets, g.spacing,
+                               g.file_order)
 
 
 def _buckling_mode(file, key, imp, n):

@@ -217,7 +217,9 @@ class ImperfectionSpec(Strict):
     type: Literal["analytic", "file", "random", "mode"]
     amplitude: float = 1.0
     expression: str | None = None  # analytic: function of x, y, z, r, theta (numpy syntax)
-    file: str | None = None  # file: CSV of dx, dy, dz per particle; mode: a buckle results dir
+    # file: CSV of dx, dy, dz per particle (a mesh's: in the file's node order); mode: a buckle
+    # results dir
+    file: str | None = None
     mode: Annotated[int, Field(ge=1)] = 1  # mode: which buckling mode (1 = lowest)
     seed: int = 0  # random
     direction: Literal["normal", "x", "y", "z"] = "normal"

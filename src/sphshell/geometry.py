@@ -30,6 +30,9 @@ class SurfaceGeometry:
         boundary term)
     sets: named particle sets (index arrays), e.g. a generator's edges
     spacing: (n,) characteristic particle spacing (used for the smoothing length)
+    file_order: (n,) for a mesh whose particles were renumbered (sphshell.mesh): each
+        particle's position in the file's order of the nodes kept, the order of per-particle
+        input files (a CSV imperfection); None where the particles are in that order
     """
 
     positions: np.ndarray
@@ -39,6 +42,7 @@ class SurfaceGeometry:
     cells: list = field(default_factory=list)
     sets: dict = field(default_factory=dict)
     spacing: np.ndarray | None = None
+    file_order: np.ndarray | None = None
 
     def __post_init__(self):
         # 4-byte node indices (the model keeps the cells for the boundary term and the output:
@@ -306,9 +310,14 @@ def annular_plate(r_inner: float, r_outer: float, n_radial: int, n_circ: int,
     """Flat annulus r_inner <= r <= r_outer in the x-y plane (z = 0), centred at the origin.
 
     Grid: i radial (first direction, fastest) with n_radial particles from r_inner to
-    r_outer, j circumferential with n_circ node lines: particle i + n_radial*j, always
-    n_radial * n_circ particles. Without a slit the angles are 2*pi*j/n_circ and the ring
-    wraps around (n_circ cells around, no duplicate nodes). With slit=True the ring is cut
+    r_outer, j circumferential with n_circ node lines: particle i + n_radial*j (with a slit),
+    always n_radial * n_circ particles. Without a slit the angles are 2*pi*j/n_circ and the
+    ring wraps around (n_circ cells around, no duplicate nodes); its node lines are stored in
+    the order j = 0, n_circ - 1, 1, n_circ - 2, 2, ... (particle i + n_radial*k holds line
+    j = k/2 for even k, n_circ - 1 - (k - 1)/2 for odd k), so that the lines j = 0 and
+    n_circ - 1, neighbours across the wrap, are stored together and every particle's neighbours
+    lie within a few lines of it in the arrays (banded neighbour lists: the time loop's parallel
+    hourglass pass needs them, NeighbourList.chunks). With slit=True the ring is cut
     along the +x radius: the angles are 2*pi*j/(n_circ - 1), so the lines j = 0 (slit face
     at angle 0, set 'slit0') and j = n_circ - 1 (face at angle 2*pi, set 'slit1') coincide
     in space but are distinct particles, not connected by any cell (n_circ - 1 cells around).
@@ -337,6 +346,17 @@ def annular_plate(r_inner: float, r_outer: float, n_radial: int, n_circ: int,
     sets = {"inner": idx[:, 0], "outer": idx[:, -1]}
     if slit:
         sets.update(slit0=idx[0, :], slit1=idx[-1, :])
+    else:  # closed: interleave the lines from both ends (docstring)
+        k = np.arange(n_circ)
+        line = np.where(k % 2 == 0, k // 2, n_circ - 1 - k // 2)  # stored position k: line j
+        where = np.empty(n_circ, dtype=np.intp)
+        where[line] = k
+        new = (np.arange(n_radial)[None, :] + n_radial * where[:, None]).ravel()  # i + nr*j ->
+        order = np.empty_like(new)
+        order[new] = np.arange(len(new))
+        pos, normals, radial = pos[order], normals[order], radial[order]
+        quads = new[quads]
+        sets = {name: np.sort(new[v]) for name, v in sets.items()}
     return _surface(pos, normals, radial, [("quad", quads)], sets)
 
 

@@ -575,7 +575,8 @@ def _rodrigues_entries(t0, t1, t2):
     else:
         th = math.sqrt(th2)
         s = math.sin(th) / th
-        c = (1.0 - math.cos(th)) / th2
+        hs = math.sin(0.5 * th)
+        c = 2.0 * hs * hs / th2  # (1 - cos th) / th^2 without the cancellation of 1 - cos
     return (1.0 - c * (t1 * t1 + t2 * t2), -s * t2 + c * t0 * t1, s * t1 + c * t0 * t2,
             s * t2 + c * t0 * t1, 1.0 - c * (t0 * t0 + t2 * t2), -s * t0 + c * t1 * t2,
             -s * t1 + c * t0 * t2, s * t0 + c * t1 * t2, 1.0 - c * (t0 * t0 + t1 * t1))

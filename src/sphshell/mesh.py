@@ -107,7 +107,11 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
     keep the file's order unless the mesh has at least PARALLEL_FROM (4 000) of them, the size
     from which the time loop runs on all threads, and the file order's bandwidth (the largest
     index difference of two nodes of a cell) exceeds twice that of the reverse Cuthill-McKee
-    order of the cell graph; then they follow the latter (:func:`banded_node_order`). Mesh generators often number boundary nodes
+    order of the cell graph; then they follow the latter (:func:`banded_node_order`), the
+    geometry's ``file_order`` says where each particle is in the file's order (a CSV
+    imperfection's rows are read in that order), and the named sets list their particles in
+    the file's node order (a history's "index within the set" names the same node as in file
+    order); the random imperfection draws its values in particle order. Mesh generators often number boundary nodes
     first, which puts neighbours at opposite ends of the arrays: the time loop's hourglass pass
     then finds a single chunk of NeighbourList.chunks and runs on one thread, and the gathers
     lose their cache locality.
@@ -250,8 +254,11 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
         tangents /= tn[:, None]
 
     sets = _named_sets(m, new_index)
+    in_file_order = np.sort(node_map)
+    file_order = None if np.array_equal(node_map, in_file_order) else \
+        np.searchsorted(in_file_order, node_map)
     geom = SurfaceGeometry(pos, normals, nodal_areas(pos, cells), tangents, cells, sets,
-                           particle_spacing(pos, cells))
+                           particle_spacing(pos, cells), file_order)
     return (geom, node_map) if return_node_map else geom
 
 
@@ -300,7 +307,7 @@ def _named_sets(m, new_index: np.ndarray) -> dict:
         nodes = np.unique(np.asarray(nodes, dtype=np.intp).ravel())
         nodes = nodes[(nodes >= 0) & (nodes < len(new_index))]
         p = new_index[nodes]
-        return np.sort(p[p >= 0])
+        return p[p >= 0]  # in file order (a renumbered mesh's "index within the set" keeps)
 
     sets = {}
     for name, nodes in (m.point_sets or {}).items():

@@ -48,6 +48,7 @@ DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consi
 INTEGRATION_TOLERANCE = 1e-10  # |R_b - B_b| / spacing_b below which a particle needs no correction
 FLAT_LIMIT = 1e-2  # largest h |grad N| of a model whose weights get the integration correction
 POOR_ORDER_CHUNKS = 4  # fewer chunks of NeighbourList.chunks in a parallel-sized model: warned
+MAX_COMPONENTS = 16  # more connected components in S: factorised as one matrix
 GRAM_BLOCKS = 8  # column blocks of the integration correction's S = C W C^T (peak memory)
 DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
@@ -519,6 +520,8 @@ def _solve_by_components(S, target, eps):
     from scipy.sparse.csgraph import connected_components
 
     count, labels = connected_components(S, directed=False)
+    if count > MAX_COMPONENTS:  # each block costs a pass over S: many small ones, one LU
+        count, labels = 1, np.zeros(len(target), dtype=np.int32)
     lam = np.zeros(len(target))
     for c in range(count):
         rows = np.flatnonzero(labels == c)

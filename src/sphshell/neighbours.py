@@ -69,7 +69,7 @@ class NeighbourList:
         lists only (at least CHUNK_TARGET particles per chunk, more where the lists' bandwidth
         asks for it), never on the thread count, so such a pass does the same arithmetic in
         the same order on any number of threads. Lists of a poorly ordered model (bandwidth
-        near n) give a single chunk: the pass is then serial.
+        near n) give one or two chunks: the pass is then serial.
         """
         out = np.empty((len(self.ptr) - 1) // CHUNK_TARGET + 2, dtype=np.int64)
         m = _two_colour_chunks(self.ptr, self.idx, CHUNK_TARGET, out)
