@@ -492,7 +492,10 @@ def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, chunks, basis_inv, wk,
                                 grad_x, P, S, f_cons, f_visc, e_hg):
     """Pass 2: hourglass penalty (energy-based) and artificial viscosity (Eq. 8), pairwise.
 
-    The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
+    Each pair is visited once, from its lower particle, and adds to both ends; the chunks of
+    NeighbourList.chunks run in parallel one colour at a time (the even ones, then the odd
+    ones), after f_cons, f_visc and e_hg are zeroed; P and S receive their hourglass parts on
+    top of the strain pass's. The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
     viscosity are formed pair by pair from the reference positions, the smoothing lengths and
     the stored kernel values wk (one division per pair, none per approaching pair beyond the
     viscosity's own), not read from per-pair arrays."""
