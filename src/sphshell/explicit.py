@@ -196,12 +196,12 @@ def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
 
 
 RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate
-SERIAL_BELOW = PARALLEL_FROM  # particles: below, one thread (neighbours.PARALLEL_FROM)
 
 
 def default_threads(n: int) -> int:
-    """All cores for large models, one thread for small ones (measured crossover)."""
-    return numba.config.NUMBA_NUM_THREADS if n >= SERIAL_BELOW else 1
+    """All cores from neighbours.PARALLEL_FROM particles on, one thread below (measured
+    crossover)."""
+    return numba.config.NUMBA_NUM_THREADS if n >= PARALLEL_FROM else 1
 
 
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:

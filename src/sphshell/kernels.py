@@ -59,11 +59,12 @@ rounding instead of two (as C compilers do by default), which made the step abou
 else: no reassociation, so the inner reductions keep their order and are not vectorised, and no
 assumption of finite values, so a diverging state still shows as NaN or inf. Memory: neighbour
 indices are int32, and the hourglass pass forms the reference pair coordinates (X_b - X_a in
-the bases [A1 A2 N] of a and of b) from the positions and the per-particle inverse bases instead of reading a stored
-(npairs, 3) array and its reverse-pair entry; it also forms the hourglass pair stiffness
-k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a division per pair, hidden
-behind the rest of the pair's work) and, for approaching pairs only, the kernel slope dW/dr of
-the viscosity (a square root; one division gives both 1/r and 1/h_ab). The kernel values W_ab
+the bases [A1 A2 N] of a and of b) from the positions and the per-particle inverse bases
+instead of reading a stored (npairs, 3) array and its reverse-pair entry; it also forms the
+hourglass pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a
+division per pair, hidden behind the rest of the pair's work) and, for approaching pairs
+only, the kernel slope dW/dr of the viscosity (a square root; one division gives both 1/r and
+1/h_ab). The kernel values W_ab
 stay stored: forming them in the normal filter too (a square root and a division per pair)
 made the step about 15 % slower. Per particle, the hourglass pass leaves its force in f_cons,
 which the gather pass completes (no separate pair-force array); the filtered directors use
@@ -495,10 +496,10 @@ def _hourglass_and_viscosity_py(x, v, d, X, N0, ptr, idx, chunks, basis_inv, wk,
     Each pair is visited once, from its lower particle, and adds to both ends; the chunks of
     NeighbourList.chunks run in parallel one colour at a time (the even ones, then the odd
     ones), after f_cons, f_visc and e_hg are zeroed; P and S receive their hourglass parts on
-    top of the strain pass's. The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the kernel slope dW/dr of the
-    viscosity are formed pair by pair from the reference positions, the smoothing lengths and
-    the stored kernel values wk (one division per pair, none per approaching pair beyond the
-    viscosity's own), not read from per-pair arrays."""
+    top of the strain pass's. The pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 and the
+    kernel slope dW/dr of the viscosity are formed pair by pair from the reference positions,
+    the smoothing lengths and the stored kernel values wk (one division per pair, none per
+    approaching pair beyond the viscosity's own), not read from per-pair arrays."""
     _hourglass_zero(f_cons, f_visc, e_hg)
     for parity in range(2):
         _hourglass_pass(parity, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,

@@ -111,10 +111,10 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
     geometry's ``file_order`` says where each particle is in the file's order (a CSV
     imperfection's rows are read in that order), and the named sets list their particles in
     the file's node order (a history's "index within the set" names the same node as in file
-    order); the random imperfection draws its values in particle order. Mesh generators often number boundary nodes
-    first, which puts neighbours at opposite ends of the arrays: the time loop's hourglass pass
-    then finds a single chunk of NeighbourList.chunks and runs on one thread, and the gathers
-    lose their cache locality.
+    order); the random imperfection draws its values in particle order. Mesh generators often
+    number boundary nodes first, which puts neighbours at opposite ends of the arrays: the time
+    loop's hourglass pass then finds one or two chunks of NeighbourList.chunks and runs on one
+    thread, and the gathers lose their cache locality.
 
     Orientation: a cell's normal follows the right-hand rule of its node order. With
     orient=True (default) the cells of each connected part are made consistent with the
