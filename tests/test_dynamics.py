@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from sphshell import kernels
 from sphshell.boundary import Force, Support, smooth_step
 from sphshell.explicit import ExplicitSettings, ExplicitSolver, internal_forces
 from sphshell.geometry import rectangular_plate
@@ -158,18 +159,35 @@ def test_energy_balance_of_a_loaded_plate(steel):
     assert e.relative_balance_error < 1e-3
 
 
-@pytest.mark.parametrize("nx, ny, steps", [(26, 3, 200), (200, 6, 60)])
-def test_serial_and_parallel_kernels_give_identical_steps(nx, ny, steps):
-    """The serial and the parallel compilations of the time loop do the same arithmetic per
-    particle, so a run is bit-identical on one thread and on two (the 200 x 6 column has 7
-    chunks for the half-pair hourglass pass, both colours in parallel)."""
-    import numba
+def _column_solver(threads):
     from sphshell.cases import ColumnCase, euler_column
+    return euler_column(ColumnCase(nx=26, ny=3), threads=threads)
+
+
+def _strip_solver(threads):
+    """A 12 x 200 strip numbered across (2 400 particles, 18 chunks: two bands of the fused
+    force pass), clamped at one end, pushed sideways and loaded at the other, in motion."""
+    from sphshell.material import ElasticMaterial
+    g = rectangular_plate(22.0, 398.0, 12, 200)
+    m = model_from_geometry(g, 1.0, ElasticMaterial(210000.0, 0.3, 7.85e-9))
+    conditions = [Support(g.sets["y0"], ("clamped",)),
+                  Force(g.sets["y1"], (0.0, 5.0, 20.0), smooth_step(1e-4), distributed=True)]
+    sv = ExplicitSolver(m, conditions, ExplicitSettings(duration=1.0, threads=threads))
+    sv.state.v[:] = 50.0 * (m.positions[:, 1:2] / 398.0) ** 2 * m.normals
+    sv.state.v[g.sets["y0"]] = 0.0
+    assert kernels.band_count(len(m.neighbours.chunks) - 1) >= 2
+    return sv
+
+
+@pytest.mark.parametrize("build, steps", [(_column_solver, 200), (_strip_solver, 60)])
+def test_serial_and_parallel_kernels_give_identical_steps(build, steps):
+    """The serial and the parallel compilations of the time loop do the same arithmetic per
+    particle, so a run is bit-identical on one thread and on two (the strip has two bands of
+    the fused force pass, which then run in parallel, and many chunks)."""
+    import numba
     states = []
     for threads in (1, 2):
-        sv = euler_column(ColumnCase(nx=nx, ny=ny), threads=threads)
-        if nx == 200:
-            assert len(sv.model.neighbours.chunks) - 1 >= 6
+        sv = build(threads)
         saved = numba.get_num_threads()
         try:
             sv.step(steps)

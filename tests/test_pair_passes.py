@@ -1,6 +1,7 @@
 """The half-pair hourglass pass (each pair visited once, added to both ends, chunks of two
 colours in parallel) against a gather-form NumPy evaluation of the same formulas, pair by
-ordered pair; and the chunks' colouring property."""
+ordered pair; the chunks' colouring property; and the fused force pass (the three passes chunk
+by chunk, in bands) against the three passes run one after the other."""
 
 import numpy as np
 import pytest
@@ -115,3 +116,62 @@ def test_half_pair_hourglass_pass_matches_the_gather_form(panel_model, mode, sin
         scale = np.max(np.abs(want))
         assert scale > 0.0
         assert np.max(np.abs(got - want)) < 1e-12 * scale
+
+
+def test_band_count_gives_bands_of_enough_chunks():
+    for nc in range(1, 3000):
+        nb = kernels.band_count(nc)
+        assert nb >= 1 and nb & (nb - 1) == 0 and nb <= kernels.MAX_BANDS
+        assert (nb == 1) == (nc < 2 * kernels.BAND_MIN_CHUNKS)
+        if nb > 1:
+            sizes = np.diff([r * nc // nb for r in range(nb + 1)])
+            assert sizes.min() >= kernels.BAND_MIN_CHUNKS
+            assert nb == kernels.MAX_BANDS or nc < 2 * nb * kernels.BAND_CHUNKS
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("nx, ny", [(10, 500), (12, 30)])
+def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads):
+    """The fused pass (bands of chunks, each chunk's passes 1-3 staggered, the band edges
+    after) gives the forces of strains_and_resultants, hourglass_and_viscosity and
+    gather_forces run in sequence over the whole model: a 10 x 500 plate (several bands) and a
+    12 x 30 one (fewer than 2 BAND_MIN_CHUNKS chunks: one band), in a deformed, moving state."""
+    import numba
+
+    from sphshell.explicit import Mechanics, Workspace, force_call_arguments, internal_forces
+    from sphshell.geometry import rectangular_plate
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_geometry
+    m = model_from_geometry(rectangular_plate(2.0 * (nx - 1), 2.0 * (ny - 1), nx, ny), 0.5,
+                            ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
+    nc = len(m.neighbours.chunks) - 1
+    assert (kernels.band_count(nc) >= 4) == (ny == 500)
+    mech = Mechanics(m, np.ones(m.n), np.ones(m.n), 0.1, 1.0)
+    rng = np.random.default_rng(11)
+    u = rng.standard_normal((m.n, 3))
+    x = m.positions + 0.05 * u + 0.01 * np.sin(m.positions[:, [1, 0, 1]])
+    d = m.normals + 0.05 * rng.standard_normal((m.n, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    v = 100.0 * rng.standard_normal((m.n, 3))
+    fused = internal_forces(mech, x, d, v, threads=threads)
+    ws = Workspace.allocate(m.n)
+    args = force_call_arguments(mech, x, v, d, ws)
+    (x_, v_, d_, X, N0, ptr, idx, rev, chunks, G, gsum, K, mref, cref, sref, Binv, wk, h, area,
+     thick, E, nu, ks, rho, c_hg, hg_mode, mu, c_sound, grad_x, grad_d, P, Q, S, res, strain,
+     energy, f_visc, e_hg, f_cons, tau) = args
+    saved = numba.get_num_threads()
+    numba.set_num_threads(threads)
+    try:
+        kernels.strains_and_resultants(x_, d_, ptr, idx, G, K, mref, cref, sref, area, thick, E,
+                                       nu, ks, grad_x, grad_d, P, Q, S, res, strain, energy)
+        kernels.hourglass_and_viscosity(x_, v_, d_, X, N0, ptr, idx, chunks, Binv, wk, h, c_hg,
+                                        hg_mode, area, thick, E, nu, ks, rho, mu, c_sound,
+                                        grad_x, P, S, f_cons, f_visc, e_hg)
+        kernels.gather_forces(d_, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
+    finally:
+        numba.set_num_threads(saved)
+    for name in ("f_cons", "tau", "f_visc", "e_hg", "energy", "P", "S", "resultants"):
+        got, want = getattr(fused, name), getattr(ws, name)
+        scale = np.max(np.abs(want))
+        assert scale > 0.0, name
+        assert np.max(np.abs(got - want)) < 1e-12 * scale, name

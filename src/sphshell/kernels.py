@@ -32,7 +32,12 @@ viscous force are antisymmetric or symmetric in a and b, so the reverse pair's s
 change: half the pair arithmetic of the gather form). It runs in parallel over the chunks of
 NeighbourList.chunks, the even ones and then the odd ones, so that no two threads write to the
 same particle; the chunks depend on the lists only, so all loops give results independent of
-the number of threads.
+the number of threads. In the time loop the three force passes run fused, chunk by chunk (pass 1
+on chunk c, pass 2 on chunk c - 1, pass 3 on chunk c - 2), in bands of chunks that run in
+parallel (:func:`_internal_forces_py`), so that what one pass writes is still in the cache when
+the next one reads it instead of going to memory and back (the N = 25 000 plate's whole step on
+one thread: 57 -> 49 ns per pair, 250 000: 58 -> 53; the 2 500 one, which fits in the cache,
+is unchanged).
 
 Performance notes. Each per-particle loop exists twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
@@ -94,6 +99,12 @@ FP_FLAGS = {"contract"}
 # below these squared angles the rotation kernels use Taylor series exact to rounding
 SERIES_THETA2_MAX = 1e-2  # Rodrigues: th < 0.1
 ASIN_SERIES_S2_MAX = 1e-4  # the normal filter's arcsine: sin < 0.01
+BLOCK = 256  # particles per iteration of the per-particle prange loops of the passes
+# bands of the fused force pass (band_count): at least BAND_MIN_CHUNKS chunks each, about
+# BAND_CHUNKS where there are enough, at most MAX_BANDS
+BAND_MIN_CHUNKS = 4
+BAND_CHUNKS = 8
+MAX_BANDS = 64
 
 
 def _twins(loop):
@@ -171,14 +182,16 @@ def _store_row8(out, a, v0, v1, v2, v3, v4, v5, v6, v7):
     out[a, 7] = v7
 
 
-def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
-                  kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+@njit(cache=True, nogil=True, fastmath=FP_FLAGS)
+def _strains_range(lo, hi, x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
+                   nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+    """Pass 1 on the particles lo <= a < hi (:func:`strains_and_resultants`)."""
     n = x.shape[0]
     keep_grad_d = grad_d.shape[0] == n  # optional outputs: empty arrays skip them
     keep_strain = strain.shape[0] == n
     keep_res = res.shape[0] == n
     keep_forces = P.shape[0] == n  # no rows: resultants (or strains) of a state only
-    for a in prange(n):
+    for a in range(lo, hi):
         xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
         da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
         a1x = a1y = a1z = a2x = a2y = a2z = 0.0
@@ -258,6 +271,15 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
         S[a, 2] = A * (s0 * a1z + s1 * a2z)
 
 
+def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
+                  kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+    n = x.shape[0]
+    for j in prange((n + BLOCK - 1) // BLOCK):
+        _strains_range(j * BLOCK, min(n, (j + 1) * BLOCK), x, d, ptr, idx, G, K, metric_ref,
+                       curv_ref, shear_ref, area, thick, E, nu, kshear, grad_x, grad_d, P, Q, S,
+                       res, strain, energy)
+
+
 _strains_parallel, _strains_serial = _twins(_strains_loop)
 _strains_pass = _strains_serial  # the loop a pass calls; rebound per chain by _variants
 
@@ -297,189 +319,207 @@ def normal_mismatch_weight(mode, t, rr):
     return 1.0 - min(1.0, t * t / (12.0 * rr)) if mode == 1 else 1.0
 
 
-def _hourglass_zero_loop(f_cons, f_visc, e_hg):
-    for a in prange(f_cons.shape[0]):
+@njit(cache=True, nogil=True)
+def _hourglass_zero_range(lo, hi, f_cons, f_visc, e_hg):
+    """f_cons, f_visc, e_hg = 0 on the particles lo <= a < hi (before the pass adds to them)."""
+    for a in range(lo, hi):
         f_cons[a, 0] = f_cons[a, 1] = f_cons[a, 2] = 0.0
         f_visc[a, 0] = f_visc[a, 1] = f_visc[a, 2] = 0.0
         e_hg[a] = 0.0
 
 
+def _hourglass_zero_loop(f_cons, f_visc, e_hg):
+    n = f_cons.shape[0]
+    for j in prange((n + BLOCK - 1) // BLOCK):
+        _hourglass_zero_range(j * BLOCK, min(n, (j + 1) * BLOCK), f_cons, f_visc, e_hg)
+
+
+@njit(cache=True, nogil=True, fastmath=FP_FLAGS)
+def _hourglass_chunk(c, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
+                     area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons,
+                     f_visc, e_hg):
+    """Pass 2 on the pairs (a, b > a) of the particles a of chunk c (:func:`
+    hourglass_and_viscosity`): adds to a and to b, which is in chunk c or c + 1."""
+    cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
+    shear_ratio = shear_to_membrane_rigidity(kshear, nu)  # the chord penalty's rigidity
+    for a in range(_U(chunks[c]), _U(chunks[c + 1])):
+        fx = fy = fz = 0.0
+        vx = vy = vz = 0.0
+        p00 = p10 = p20 = p01 = p11 = p21 = 0.0
+        s0 = s1 = s2 = 0.0
+        energy = 0.0
+        xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
+        da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
+        va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
+        ta = thick[a]
+        ha = h[a]
+        Aa = area[a]
+        a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
+        a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
+        Xa0, Xa1, Xa2 = X[a, 0], X[a, 1], X[a, 2]
+        Ba00, Ba01, Ba02 = basis_inv[a, 0, 0], basis_inv[a, 0, 1], basis_inv[a, 0, 2]
+        Ba10, Ba11, Ba12 = basis_inv[a, 1, 0], basis_inv[a, 1, 1], basis_inv[a, 1, 2]
+        Ba20, Ba21, Ba22 = basis_inv[a, 2, 0], basis_inv[a, 2, 1], basis_inv[a, 2, 2]
+        p0 = _U(ptr[a])
+        p1 = _U(ptr[a + 1])
+        while p0 < p1 and _U(idx[p0]) < a:  # the list is sorted: pairs b > a from p0 on
+            p0 += _U(1)
+        for p in range(p0, p1):
+            b = _U(idx[p])
+            dx0 = x[b, 0] - xa0
+            dx1 = x[b, 1] - xa1
+            dx2 = x[b, 2] - xa2
+            # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness
+            # and the kernel slope are formed from it (and the stored kernel W_ab)
+            DX0 = X[b, 0] - Xa0
+            DX1 = X[b, 1] - Xa1
+            DX2 = X[b, 2] - Xa2
+            rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
+            tab = 0.5 * (ta + thick[b])
+            if c_hg > 0.0:
+                # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is
+                # the pair's coordinates, -r those of the reverse pair (Model.pair_coords)
+                c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
+                c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
+                c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
+                r0 = (basis_inv[b, 0, 0] * DX0 + basis_inv[b, 0, 1] * DX1
+                      + basis_inv[b, 0, 2] * DX2)
+                r1 = (basis_inv[b, 1, 0] * DX0 + basis_inv[b, 1, 1] * DX1
+                      + basis_inv[b, 1, 2] * DX2)
+                r2 = (basis_inv[b, 2, 0] * DX0 + basis_inv[b, 2, 1] * DX1
+                      + basis_inv[b, 2, 2] * DX2)
+                # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d;
+                # e_ba = -e_ab (c and r swap and change sign)
+                e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
+                                  + r0 * grad_x[b, 0, 0] + r1 * grad_x[b, 0, 1] + r2 * d[b, 0])
+                e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
+                                  + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
+                e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
+                                  + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
+                # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
+                k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
+                q0 = q1 = q2 = 0.0  # dPi/dd, the part common to both ends
+                u0 = u1 = u2 = 0.0  # force on a (x 2), -force on b (x 2): chord part
+                qe = 0.0  # twice the pair's energy share of each end: chord part
+                if hg_normal > 0.0:
+                    # normal part of e along m = (d_a + d_b)/2: scaled by the bending
+                    # rigidity, 1/2 k (|e|^2 - g (e.m)^2), g = 1 - min(1, t^2 / 12 r^2)
+                    # ("bending"), or removed (g = 1) and replaced by the chord's mismatch
+                    # with the directors, c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with
+                    # the shear rigidity ("director", hourglass_normal_energy); k e becomes
+                    # k (e - g s m), s = e.m, and m adds -k g s e to dPi/dd of both ends
+                    g = normal_mismatch_weight(hg_normal, tab, rr_ref)
+                    m0 = 0.5 * (da0 + d[b, 0])
+                    m1 = 0.5 * (da1 + d[b, 1])
+                    m2 = 0.5 * (da2 + d[b, 2])
+                    gs = g * (e0 * m0 + e1 * m1 + e2 * m2)
+                    q0 = -k * gs * e0
+                    q1 = -k * gs * e1
+                    q2 = -k * gs * e2
+                    ke0 = k * (e0 - gs * m0)
+                    ke1 = k * (e1 - gs * m1)
+                    ke2 = k * (e2 - gs * m2)
+                    if hg_normal == 2.0:
+                        kn = k * shear_ratio
+                        cn = (dx0 * m0 + dx1 * m1 + dx2 * m2) - 0.5 * (
+                            DX0 * (N0[a, 0] + N0[b, 0]) + DX1 * (N0[a, 1] + N0[b, 1])
+                            + DX2 * (N0[a, 2] + N0[b, 2]))
+                        knc = kn * cn
+                        u0 = knc * m0  # force on a (x 2 below): k_n c m; on b: -k_n c m
+                        u1 = knc * m1
+                        u2 = knc * m2
+                        q0 += knc * dx0  # dPi/dd of either end: k_n c (x_b - x_a)
+                        q1 += knc * dx1
+                        q2 += knc * dx2
+                        qe = knc * cn
+                else:
+                    ke0 = k * e0
+                    ke1 = k * e1
+                    ke2 = k * e2
+                # energy 1/2 k e.(e - g s m), half to each end; force 2 k (e - g s m) on a
+                # and its opposite on b (the factors 2 and 1/2 of a's sums are applied after
+                # the loop: scaling by a power of two is exact)
+                qe += ke0 * e0 + ke1 * e1 + ke2 * e2
+                u0 += ke0
+                u1 += ke1
+                u2 += ke2
+                energy += qe
+                fx += u0
+                fy += u1
+                fz += u2
+                p00 -= ke0 * c0
+                p10 -= ke1 * c0
+                p20 -= ke2 * c0
+                p01 -= ke0 * c1
+                p11 -= ke1 * c1
+                p21 -= ke2 * c1
+                s0 += q0 - ke0 * c2
+                s1 += q1 - ke1 * c2
+                s2 += q2 - ke2 * c2
+                # the reverse pair (b, a): its coordinates are -r, its e and k e are -e, -k e
+                e_hg[b] += 0.5 * qe
+                f_cons[b, 0] -= u0 + u0
+                f_cons[b, 1] -= u1 + u1
+                f_cons[b, 2] -= u2 + u2
+                P[b, 0, 0] -= ke0 * r0
+                P[b, 1, 0] -= ke1 * r0
+                P[b, 2, 0] -= ke2 * r0
+                P[b, 0, 1] -= ke0 * r1
+                P[b, 1, 1] -= ke1 * r1
+                P[b, 2, 1] -= ke2 * r1
+                S[b, 0] += q0 - ke0 * r2
+                S[b, 1] += q1 - ke1 * r2
+                S[b, 2] += q2 - ke2 * r2
+            if mu_visc > 0.0:
+                w0 = va0 - v[b, 0]
+                w1 = va1 - v[b, 1]
+                w2 = va2 - v[b, 2]
+                # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx; only
+                # approaching pairs (theta < 0, i.e. wd > 0) are damped: tested before the
+                # sqrt
+                wd = w0 * dx0 + w1 * dx1 + w2 * dx2
+                if wd > 0.0:
+                    r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
+                    hab = 0.5 * (ha + h[b])
+                    u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
+                    inv_r = u * hab
+                    inv_h = u * r
+                    th = -wd * inv_r
+                    pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
+                    dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
+                    coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
+                    vx -= coefv * dx0  # pushes a away from b, and b away from a
+                    vy -= coefv * dx1
+                    vz -= coefv * dx2
+                    f_visc[b, 0] += coefv * dx0
+                    f_visc[b, 1] += coefv * dx1
+                    f_visc[b, 2] += coefv * dx2
+        f_cons[a, 0] += 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
+        f_cons[a, 1] += 2.0 * fy
+        f_cons[a, 2] += 2.0 * fz
+        f_visc[a, 0] += vx
+        f_visc[a, 1] += vy
+        f_visc[a, 2] += vz
+        e_hg[a] += 0.5 * energy
+        P[a, 0, 0] += p00
+        P[a, 1, 0] += p10
+        P[a, 2, 0] += p20
+        P[a, 0, 1] += p01
+        P[a, 1, 1] += p11
+        P[a, 2, 1] += p21
+        S[a, 0] += s0
+        S[a, 1] += s1
+        S[a, 2] += s2
+
+
 def _hourglass_chunks_loop(parity, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,
                            hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x,
                            P, S, f_cons, f_visc, e_hg):
-    cm_per_t = membrane_stiffness(E, nu, 1.0)  # C_m = E t / (1 - nu^2) per unit thickness
-    shear_ratio = shear_to_membrane_rigidity(kshear, nu)  # the chord penalty's rigidity
     # the chunks of one colour (parity): none writes to a particle another one writes to
     for jc in prange((chunks.shape[0] - 1 - parity + 1) // 2):
-        c = 2 * jc + parity
-        for a in range(_U(chunks[c]), _U(chunks[c + 1])):
-            fx = fy = fz = 0.0
-            vx = vy = vz = 0.0
-            p00 = p10 = p20 = p01 = p11 = p21 = 0.0
-            s0 = s1 = s2 = 0.0
-            energy = 0.0
-            xa0, xa1, xa2 = x[a, 0], x[a, 1], x[a, 2]
-            da0, da1, da2 = d[a, 0], d[a, 1], d[a, 2]
-            va0, va1, va2 = v[a, 0], v[a, 1], v[a, 2]
-            ta = thick[a]
-            ha = h[a]
-            Aa = area[a]
-            a1x, a1y, a1z = grad_x[a, 0, 0], grad_x[a, 1, 0], grad_x[a, 2, 0]
-            a2x, a2y, a2z = grad_x[a, 0, 1], grad_x[a, 1, 1], grad_x[a, 2, 1]
-            Xa0, Xa1, Xa2 = X[a, 0], X[a, 1], X[a, 2]
-            Ba00, Ba01, Ba02 = basis_inv[a, 0, 0], basis_inv[a, 0, 1], basis_inv[a, 0, 2]
-            Ba10, Ba11, Ba12 = basis_inv[a, 1, 0], basis_inv[a, 1, 1], basis_inv[a, 1, 2]
-            Ba20, Ba21, Ba22 = basis_inv[a, 2, 0], basis_inv[a, 2, 1], basis_inv[a, 2, 2]
-            p0 = _U(ptr[a])
-            p1 = _U(ptr[a + 1])
-            while p0 < p1 and _U(idx[p0]) < a:  # the list is sorted: pairs b > a from p0 on
-                p0 += _U(1)
-            for p in range(p0, p1):
-                b = _U(idx[p])
-                dx0 = x[b, 0] - xa0
-                dx1 = x[b, 1] - xa1
-                dx2 = x[b, 2] - xa2
-                # reference separation X_b - X_a: the pair coordinates, the hourglass stiffness
-                # and the kernel slope are formed from it (and the stored kernel W_ab)
-                DX0 = X[b, 0] - Xa0
-                DX1 = X[b, 1] - Xa1
-                DX2 = X[b, 2] - Xa2
-                rr_ref = DX0 * DX0 + DX1 * DX1 + DX2 * DX2
-                tab = 0.5 * (ta + thick[b])
-                if c_hg > 0.0:
-                    # reference separation in the bases [A1 A2 N] of a (c) and of b (r): c is
-                    # the pair's coordinates, -r those of the reverse pair (Model.pair_coords)
-                    c0 = Ba00 * DX0 + Ba01 * DX1 + Ba02 * DX2
-                    c1 = Ba10 * DX0 + Ba11 * DX1 + Ba12 * DX2
-                    c2 = Ba20 * DX0 + Ba21 * DX1 + Ba22 * DX2
-                    r0 = (basis_inv[b, 0, 0] * DX0 + basis_inv[b, 0, 1] * DX1
-                          + basis_inv[b, 0, 2] * DX2)
-                    r1 = (basis_inv[b, 1, 0] * DX0 + basis_inv[b, 1, 1] * DX1
-                          + basis_inv[b, 1, 2] * DX2)
-                    r2 = (basis_inv[b, 2, 0] * DX0 + basis_inv[b, 2, 1] * DX1
-                          + basis_inv[b, 2, 2] * DX2)
-                    # e_ab = (x_b - x_a) - 1/2 (F_a + F_b)(X_b - X_a), F dX = c1 a1 + c2 a2 + c3 d;
-                    # e_ba = -e_ab (c and r swap and change sign)
-                    e0 = dx0 - 0.5 * (c0 * a1x + c1 * a2x + c2 * da0
-                                      + r0 * grad_x[b, 0, 0] + r1 * grad_x[b, 0, 1] + r2 * d[b, 0])
-                    e1 = dx1 - 0.5 * (c0 * a1y + c1 * a2y + c2 * da1
-                                      + r0 * grad_x[b, 1, 0] + r1 * grad_x[b, 1, 1] + r2 * d[b, 1])
-                    e2 = dx2 - 0.5 * (c0 * a1z + c1 * a2z + c2 * da2
-                                      + r0 * grad_x[b, 2, 0] + r1 * grad_x[b, 2, 1] + r2 * d[b, 2])
-                    # k_ab = C_m(t_ab) A_a A_b W_ab / r_ab^2 (hourglass_pair_stiffness)
-                    k = c_hg * (cm_per_t * tab * Aa * area[b] * wk[p] / rr_ref)
-                    q0 = q1 = q2 = 0.0  # dPi/dd, the part common to both ends
-                    u0 = u1 = u2 = 0.0  # force on a (x 2), -force on b (x 2): chord part
-                    qe = 0.0  # twice the pair's energy share of each end: chord part
-                    if hg_normal > 0.0:
-                        # normal part of e along m = (d_a + d_b)/2: scaled by the bending
-                        # rigidity, 1/2 k (|e|^2 - g (e.m)^2), g = 1 - min(1, t^2 / 12 r^2)
-                        # ("bending"), or removed (g = 1) and replaced by the chord's mismatch
-                        # with the directors, c = (x_b - x_a).m - (X_b - X_a).M, 1/2 k_n c^2 with
-                        # the shear rigidity ("director", hourglass_normal_energy); k e becomes
-                        # k (e - g s m), s = e.m, and m adds -k g s e to dPi/dd of both ends
-                        g = normal_mismatch_weight(hg_normal, tab, rr_ref)
-                        m0 = 0.5 * (da0 + d[b, 0])
-                        m1 = 0.5 * (da1 + d[b, 1])
-                        m2 = 0.5 * (da2 + d[b, 2])
-                        gs = g * (e0 * m0 + e1 * m1 + e2 * m2)
-                        q0 = -k * gs * e0
-                        q1 = -k * gs * e1
-                        q2 = -k * gs * e2
-                        ke0 = k * (e0 - gs * m0)
-                        ke1 = k * (e1 - gs * m1)
-                        ke2 = k * (e2 - gs * m2)
-                        if hg_normal == 2.0:
-                            kn = k * shear_ratio
-                            cn = (dx0 * m0 + dx1 * m1 + dx2 * m2) - 0.5 * (
-                                DX0 * (N0[a, 0] + N0[b, 0]) + DX1 * (N0[a, 1] + N0[b, 1])
-                                + DX2 * (N0[a, 2] + N0[b, 2]))
-                            knc = kn * cn
-                            u0 = knc * m0  # force on a (x 2 below): k_n c m; on b: -k_n c m
-                            u1 = knc * m1
-                            u2 = knc * m2
-                            q0 += knc * dx0  # dPi/dd of either end: k_n c (x_b - x_a)
-                            q1 += knc * dx1
-                            q2 += knc * dx2
-                            qe = knc * cn
-                    else:
-                        ke0 = k * e0
-                        ke1 = k * e1
-                        ke2 = k * e2
-                    # energy 1/2 k e.(e - g s m), half to each end; force 2 k (e - g s m) on a
-                    # and its opposite on b (the factors 2 and 1/2 of a's sums are applied after
-                    # the loop: scaling by a power of two is exact)
-                    qe += ke0 * e0 + ke1 * e1 + ke2 * e2
-                    u0 += ke0
-                    u1 += ke1
-                    u2 += ke2
-                    energy += qe
-                    fx += u0
-                    fy += u1
-                    fz += u2
-                    p00 -= ke0 * c0
-                    p10 -= ke1 * c0
-                    p20 -= ke2 * c0
-                    p01 -= ke0 * c1
-                    p11 -= ke1 * c1
-                    p21 -= ke2 * c1
-                    s0 += q0 - ke0 * c2
-                    s1 += q1 - ke1 * c2
-                    s2 += q2 - ke2 * c2
-                    # the reverse pair (b, a): its coordinates are -r, its e and k e are -e, -k e
-                    e_hg[b] += 0.5 * qe
-                    f_cons[b, 0] -= u0 + u0
-                    f_cons[b, 1] -= u1 + u1
-                    f_cons[b, 2] -= u2 + u2
-                    P[b, 0, 0] -= ke0 * r0
-                    P[b, 1, 0] -= ke1 * r0
-                    P[b, 2, 0] -= ke2 * r0
-                    P[b, 0, 1] -= ke0 * r1
-                    P[b, 1, 1] -= ke1 * r1
-                    P[b, 2, 1] -= ke2 * r1
-                    S[b, 0] += q0 - ke0 * r2
-                    S[b, 1] += q1 - ke1 * r2
-                    S[b, 2] += q2 - ke2 * r2
-                if mu_visc > 0.0:
-                    w0 = va0 - v[b, 0]
-                    w1 = va1 - v[b, 1]
-                    w2 = va2 - v[b, 2]
-                    # Eq. (8): theta_ab = v_ab . x_ab / |x_ab|, with x_ab = x_a - x_b = -dx; only
-                    # approaching pairs (theta < 0, i.e. wd > 0) are damped: tested before the
-                    # sqrt
-                    wd = w0 * dx0 + w1 * dx1 + w2 * dx2
-                    if wd > 0.0:
-                        r = math.sqrt(dx0 * dx0 + dx1 * dx1 + dx2 * dx2)
-                        hab = 0.5 * (ha + h[b])
-                        u = 1.0 / (r * hab)  # one division gives 1/r and 1/h_ab
-                        inv_r = u * hab
-                        inv_h = u * r
-                        th = -wd * inv_r
-                        pi_ab = mu_visc * (-c_sound * th + 2.0 * th * th)  # rho0 Pi_0ab, Eq. (10)
-                        dw = _spline_slope(math.sqrt(rr_ref) * inv_h, inv_h)  # dW/dr, reference
-                        coefv = rho * tab * Aa * area[b] * pi_ab * (-dw) * inv_r
-                        vx -= coefv * dx0  # pushes a away from b, and b away from a
-                        vy -= coefv * dx1
-                        vz -= coefv * dx2
-                        f_visc[b, 0] += coefv * dx0
-                        f_visc[b, 1] += coefv * dx1
-                        f_visc[b, 2] += coefv * dx2
-            f_cons[a, 0] += 2.0 * fx  # hourglass part; the gather pass subtracts dPi/dx
-            f_cons[a, 1] += 2.0 * fy
-            f_cons[a, 2] += 2.0 * fz
-            f_visc[a, 0] += vx
-            f_visc[a, 1] += vy
-            f_visc[a, 2] += vz
-            e_hg[a] += 0.5 * energy
-            P[a, 0, 0] += p00
-            P[a, 1, 0] += p10
-            P[a, 2, 0] += p20
-            P[a, 0, 1] += p01
-            P[a, 1, 1] += p11
-            P[a, 2, 1] += p21
-            S[a, 0] += s0
-            S[a, 1] += s1
-            S[a, 2] += s2
+        _hourglass_chunk(2 * jc + parity, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h,
+                         c_hg, hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound,
+                         grad_x, P, S, f_cons, f_visc, e_hg)
 
 
 _hourglass_zero_parallel, _hourglass_zero_serial = _twins(_hourglass_zero_loop)
@@ -515,9 +555,10 @@ hourglass_and_viscosity = _by_threads(_hourglass_and_viscosity, "hourglass_and_v
                                       _hourglass_and_viscosity_py.__doc__)
 
 
-def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
-    n = d.shape[0]
-    for b in prange(n):
+@njit(cache=True, nogil=True, fastmath=FP_FLAGS)
+def _gather_range(lo, hi, d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+    """Pass 3 on the particles lo <= b < hi (:func:`gather_forces`)."""
+    for b in range(lo, hi):
         g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
         g1 = -(P[b, 1, 0] * gsum[b, 0] + P[b, 1, 1] * gsum[b, 1])
         g2 = -(P[b, 2, 0] * gsum[b, 0] + P[b, 2, 1] * gsum[b, 1])
@@ -542,6 +583,13 @@ def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
         tau[b, 0] = -(d[b, 1] * h2 - d[b, 2] * h1)
         tau[b, 1] = -(d[b, 2] * h0 - d[b, 0] * h2)
         tau[b, 2] = -(d[b, 0] * h1 - d[b, 1] * h0)
+
+
+def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+    n = d.shape[0]
+    for j in prange((n + BLOCK - 1) // BLOCK):
+        _gather_range(j * BLOCK, min(n, (j + 1) * BLOCK), d, ptr, idx, rev, G, gsum, P, Q, S,
+                      f_cons, tau)
 
 
 _gather_parallel, _gather_serial = _twins(_gather_loop)
@@ -675,23 +723,111 @@ def amplitude(kind, ptr, tt, vv, i, t):
     return vv[j] + (vv[j + 1] - vv[j]) * s
 
 
+@njit(cache=True)
+def band_count(nchunks):
+    """Bands of the fused force pass for a list of nchunks chunks: one below 2 BAND_MIN_CHUNKS
+    chunks, else the largest power of two (at least 2, at most MAX_BANDS) that leaves about
+    BAND_CHUNKS chunks or more to each band. A function of the lists only (never of the thread
+    count); band r is the chunks r nchunks // nb <= c < (r + 1) nchunks // nb."""
+    if nchunks < 2 * BAND_MIN_CHUNKS:
+        return 1
+    nb = 2
+    while 2 * nb * BAND_CHUNKS <= nchunks and 2 * nb <= MAX_BANDS:
+        nb *= 2
+    return nb
+
+
+def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+                shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
+                mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+                f_cons, tau):
+    nc = chunks.shape[0] - 1
+    nb = band_count(nc)
+    for r in prange(nb):
+        s = r * nc // nb
+        e = (r + 1) * nc // nb
+        head = 2 if r > 0 else 0  # gathers left to the last phase at the band's start
+        tail = 1 if r < nb - 1 else 0  # the hourglass of the last chunk: the edge phase
+        for c in range(s, e + 2):
+            if c < e:  # pass 1 on chunk c
+                lo, hi = chunks[c], chunks[c + 1]
+                _strains_range(lo, hi, x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref,
+                               area, thick, E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain,
+                               energy)
+                _hourglass_zero_range(lo, hi, f_cons, f_visc, e_hg)
+            k = c - 1  # pass 2 on chunk c - 1: needs grad x of chunks c - 1 and c
+            if s <= k < e - tail:
+                _hourglass_chunk(k, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,
+                                 hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound,
+                                 grad_x, P, S, f_cons, f_visc, e_hg)
+            g = c - 2  # pass 3 on chunk c - 2: needs passes 1-2 complete on chunks c - 3 to c - 1
+            if s + head <= g < e - 2 * tail:
+                _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
+                              f_cons, tau)
+
+
+def _band_edges_loop(chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area,
+                     thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
+                     e_hg):
+    nc = chunks.shape[0] - 1
+    nb = band_count(nc)
+    for r in prange(nb - 1):  # the last chunk of band r adds to the first of band r + 1
+        _hourglass_chunk((r + 1) * nc // nb - 1, chunks, x, v, d, X, N0, ptr, idx, basis_inv,
+                         wk, h, c_hg, hg_normal, area, thick, E, nu, kshear, rho, mu_visc,
+                         c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+
+
+def _band_gathers_loop(d, ptr, idx, rev, chunks, G, gsum, P, Q, S, f_cons, tau):
+    nc = chunks.shape[0] - 1
+    nb = band_count(nc)
+    for r in prange(nb):
+        s = r * nc // nb
+        e = (r + 1) * nc // nb
+        head = 2 if r > 0 else 0
+        tail = 2 if r < nb - 1 else 0
+        for g in range(s, e):
+            if g < s + head or g >= e - tail:
+                _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
+                              f_cons, tau)
+
+
+_bands_parallel, _bands_serial = _twins(_bands_loop)
+_band_edges_parallel, _band_edges_serial = _twins(_band_edges_loop)
+_band_gathers_parallel, _band_gathers_serial = _twins(_band_gathers_loop)
+_bands_pass = _bands_serial  # the loops the force pass calls; rebound per chain by _variants
+_band_edges_pass = _band_edges_serial
+_band_gathers_pass = _band_gathers_serial
+
+
 def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                         shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
                         hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
                         energy, f_visc, e_hg, f_cons, tau):
-    """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments."""
-    strains_and_resultants(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
-                           E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-    hourglass_and_viscosity(x, v, d, X, N0, ptr, idx, chunks, basis_inv, wk, h, c_hg, hg_normal,
-                            area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
-                            f_cons, f_visc, e_hg)
-    gather_forces(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
+    """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments.
+
+    The passes run fused, chunk by chunk of NeighbourList.chunks, so that the data one pass
+    leaves is still in the cache when the next one reads it: chunk c gets pass 1, chunk c - 1
+    pass 2 and chunk c - 2 pass 3 (a pair reaches at most into the next chunk). The chunks are
+    grouped into bands (:func:`band_count`) that run in parallel; what a band needs from its
+    neighbours comes after: the pass 2 of each band's last chunk, which adds to the next band's
+    first chunk, and then the pass 3 of the chunks next to a band edge. The order of every sum
+    depends on the lists only, so the result does not depend on the thread count.
+    """
+    _bands_pass(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+                shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
+                mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+                f_cons, tau)
+    if band_count(chunks.shape[0] - 1) > 1:
+        _band_edges_pass(chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
+                         area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
+                         f_cons, f_visc, e_hg)
+        _band_gathers_pass(d, ptr, idx, rev, chunks, G, gsum, P, Q, S, f_cons, tau)
 
 
 _internal_forces = _variants(_internal_forces_py,
-                              strains_and_resultants=_strains_and_resultants,
-                              hourglass_and_viscosity=_hourglass_and_viscosity,
-                              gather_forces=_gather_forces)
+                              _bands_pass=(_bands_parallel, _bands_serial),
+                              _band_edges_pass=(_band_edges_parallel, _band_edges_serial),
+                              _band_gathers_pass=(_band_gathers_parallel, _band_gathers_serial))
 internal_forces = _by_threads(_internal_forces, "internal_forces", _internal_forces_py.__doc__)
 
 
