@@ -187,6 +187,21 @@ def available_bytes() -> float:
     return math.inf if avail is None else float(avail)
 
 
+def warm_factorised_correction(shape: str) -> None:
+    """Build the tiny warm-up model once more with its integration correction factorised (as
+    for plates of more than a few thousand particles; the tiny one is solved matrix-free,
+    sphshell.model.MATRIX_FREE_ROWS): the first use of SuperLU and of the BLAS it calls
+    allocates about 2.6 MB for the rest of the process, a fixed cost like the compiled kernels.
+    Without it the 25 000 plate's peak counted that: 1.47 -> 1.57 kB per particle."""
+    import sphshell.model as model_module
+    saved = model_module.MATRIX_FREE_ROWS
+    model_module.MATRIX_FREE_ROWS = 0
+    try:
+        build(50, 1, shape)
+    finally:
+        model_module.MATRIX_FREE_ROWS = saved
+
+
 def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     """In this (fresh) process: peak memory of building and stepping the N-particle model."""
     # load the compiled kernels (those of the time-step estimate too) and the modules the
@@ -198,6 +213,8 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
+    warm_factorised_correction(shape)
+    release_freed_memory()  # the warm-up's freed heap goes back: the set-up cannot reuse it
     reset_peak_resident()
     base = resident_bytes()
     # as a run sets up: with the global time-step estimate (its products allocate while the

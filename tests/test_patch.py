@@ -138,3 +138,45 @@ def test_the_correction_system_is_formed_and_solved_block_by_block():
     S.setdiag(S.diagonal() + eps)
     lam = _solve_by_components(S, target, eps)
     assert np.max(np.abs(S @ lam - eps * lam - target)) < 1e-11 * np.max(np.abs(target))
+
+
+@pytest.mark.parametrize("irregular, order", [(True, 1), (False, 2)])
+def test_matrix_free_and_factorised_corrections_agree(monkeypatch, irregular, order):
+    """Small correction systems are solved matrix-free (conjugate gradients on C W C^T, never
+    formed); the factorised solution of the same system gives the same weights, and both meet
+    the integration constraint to roundoff."""
+    import sphshell.model as model
+    g = _patch(irregular)
+    found = []
+    correct = model.integration_consistent_weights
+
+    def spy(*args, **kwargs):
+        G, residual = correct(*args, **kwargs)
+        found.append(residual)
+        return G, residual
+
+    monkeypatch.setattr(model, "integration_consistent_weights", spy)
+    gram = model._weighted_gram
+    grams = []
+    monkeypatch.setattr(model, "_weighted_gram", lambda *a, **k: grams.append(1) or gram(*a, **k))
+    free = model_from_geometry(g, 1.0, STEEL, gradient_order=order)
+    assert not grams  # matrix-free: S was not formed
+    monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 0)
+    factorised = model_from_geometry(g, 1.0, STEEL, gradient_order=order)
+    assert grams
+    scale = np.max(np.abs(factorised.grad_weights))
+    assert np.max(np.abs(free.grad_weights - factorised.grad_weights)) < 1e-11 * scale
+    assert len(found) == 2 and max(found) < 1e-12
+
+
+def test_matrix_free_correction_falls_back_to_the_factorisation(monkeypatch):
+    """Where the conjugate gradients do not converge within MATRIX_FREE_ITERATIONS, S is formed
+    and factorised: the weights are those of the factorised path."""
+    import sphshell.model as model
+    g = _patch(True)
+    monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 0)
+    factorised = model_from_geometry(g, 1.0, STEEL)
+    monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 10 ** 9)
+    monkeypatch.setattr(model, "MATRIX_FREE_ITERATIONS", 2)
+    fallback = model_from_geometry(g, 1.0, STEEL)
+    assert np.array_equal(fallback.grad_weights, factorised.grad_weights)

@@ -41,7 +41,8 @@ import scipy.sparse.linalg as spla
 from .geometry import SurfaceGeometry
 from .kernel import cubic_spline_array, cubic_spline_derivative_array
 from .material import ElasticMaterial
-from .neighbours import INDEX, PARALLEL_FROM, NeighbourList, find_neighbours
+from .neighbours import (BLOCK_FRACTION, INDEX, MIN_PAIR_BLOCK, PARALLEL_FROM, NeighbourList,
+                         find_neighbours)
 
 DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
@@ -51,6 +52,11 @@ POOR_ORDER_CHUNKS = 4  # fewer chunks of NeighbourList.chunks in a parallel-size
 MAX_COMPONENTS = 16  # more connected components in S: factorised as one matrix
 GRAM_BLOCKS = 8  # column blocks of the integration correction's S = C W C^T (peak memory)
 DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
+# up to: the correction's system is first solved matrix-free (S never formed, no factors), by
+# preconditioned conjugate gradients of at most MATRIX_FREE_ITERATIONS (measured on plates:
+# 6 008 rows, 274 iterations; 9 408, 1 300; 18 928, no convergence in 5 000)
+MATRIX_FREE_ROWS = 10_000
+MATRIX_FREE_ITERATIONS = 2_000
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
@@ -397,8 +403,13 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         """(2 npv,) the metric w_p = W_ab A_b of the smallest change, twice per pair (formed
         where needed, not held through the factorisation: 39 B per particle at 250 x 100)."""
         _, a, b, _ = active()
-        return np.repeat(cubic_spline_array(np.linalg.norm(X[b] - X[a], axis=1),
-                                            0.5 * (h[a] + h[b])) * areas[b], 2)
+        out = np.empty(2 * len(a))
+        step = max(MIN_PAIR_BLOCK, len(a) // BLOCK_FRACTION)  # temporaries of a block's size
+        for p0 in range(0, len(a), step):
+            aa, bb = a[p0:p0 + step], b[p0:p0 + step]
+            out[2 * p0:2 * (p0 + len(aa))] = np.repeat(cubic_spline_array(
+                np.linalg.norm(X[bb] - X[aa], axis=1), 0.5 * (h[aa] + h[bb])) * areas[bb], 2)
+        return out
 
     pairs, _, _, quad = act = active()
     npv = len(pairs)
@@ -412,9 +423,12 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
 
     def constraint_matrix(used=None):
         """(C, used): the constraint rows (reproduction, integration) over the 2 npv weight
-        changes, the rows that occur numbered compactly (``used``: their full numbers, found
-        on the first call). Assembled into preallocated arrays, and called twice (for S and
-        for the update) so that neither C nor its assembly is held next to S's factors."""
+        changes (CSC), the rows that occur numbered compactly (``used``: their full numbers,
+        found on the first call). Written column by column into C's own arrays (a column, the
+        change of one weight, has a known number of entries: its owner's nm or 2 reproduction
+        rows, two integration rows of its neighbour, one of its owner), with no assembly in
+        coordinate form; called twice (for the solution and for the update) where S is
+        factorised, so that neither C nor its assembly is held next to S's factors."""
         a, b, quad = active()[1:]
         a_, b_ = a.astype(ix), b.astype(ix)  # (copies only where ix is int64)
         dX = X[b] - X[a]
@@ -424,39 +438,49 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         mono = [xi[:, 0], xi[:, 1]]
         if nm > 2:
             mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
-        size = 2 * (2 * npv + (nm - 2) * nq) + 6 * npv
-        rows = np.empty(size, ix)
-        cols = np.empty(size, ix)
-        vals = np.empty(size)
-        at = 0
-
-        def put(r, c, v):
-            nonlocal at
-            k = len(r)
-            rows[at:at + k], cols[at:at + k], vals[at:at + k] = r, c, v
-            at += k
-        col = np.arange(npv, dtype=ix)
-        for i in range(2):  # reproduction rows: (a, i, m), scaled by 1 / spacing_a
-            for m, v in enumerate(mono):
+        per = np.where(quad, nm, 2) + 3  # entries of each of the pair's two columns
+        nnz = 2 * int(per.sum())
+        jx = INDEX if nnz < np.iinfo(INDEX).max and ix is INDEX else np.int64
+        indptr = np.zeros(2 * npv + 1, jx)
+        np.cumsum(np.repeat(per, 2), out=indptr[1:])
+        del per
+        indices = np.empty(nnz, jx)
+        data = np.empty(nnz)
+        for i in range(2):  # column 2 col + i: the pair's weight along t_i
+            at = indptr[i:-1:2].astype(np.int64)  # the next free entry of each column
+            for m, v in enumerate(mono):  # reproduction rows (a, i, m), scaled by 1 / spacing_a
                 keep = slice(None) if m < 2 else quad
-                put(((a_ * 2 + i) * nm + m)[keep], (2 * col + i)[keep], (v / scale[a])[keep])
+                indices[at[keep]] = ((a_ * 2 + i) * nm + m)[keep]
+                data[at[keep]] = (v / scale[a])[keep]
+                at[keep] += 1
+            del at
         del mono, xi
-        for i, ti in enumerate((t1, t2)):  # integration rows: (b, k), scaled by 1 / A_b
-            for k, tk in enumerate((t1, t2)):
-                put(base + 2 * b_ + k, 2 * col + i,
-                    areas[a] * np.einsum("pk,pk->p", tk[b], ti[a]) / areas[b])
-            put(base + 2 * a_ + i, 2 * col + i, -np.ones(npv))
-        del col, a_, b_
+        # a column's last three entries: integration rows (b, k) scaled by 1 / A_b, and (a, i);
+        # by blocks of pairs (the gathered tangents are temporaries of a block's size)
+        step = max(MIN_PAIR_BLOCK, npv // BLOCK_FRACTION)
+        for p0 in range(0, npv, step):
+            aa, bb = a[p0:p0 + step], b[p0:p0 + step]
+            for i, ti in enumerate((t1, t2)):
+                end = indptr[2 * p0 + i + 1:2 * (p0 + len(aa)) + 1:2].astype(np.int64)
+                for k, tk in enumerate((t1, t2)):
+                    indices[end - 3 + k] = base + 2 * b_[p0:p0 + step] + k
+                    data[end - 3 + k] = (areas[aa] * np.einsum("pk,pk->p", tk[bb], ti[aa])
+                                         / areas[bb])
+                indices[end - 1] = base + 2 * a_[p0:p0 + step] + i
+                data[end - 1] = -1.0
+        del a_, b_
         if used is None:
             mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly
-            mask[rows] = True
+            mask[indices] = True
             used = np.flatnonzero(mask)
             del mask
-        compact = np.empty(base + 2 * n, ix)
+        compact = np.empty(base + 2 * n, jx)
         compact[used] = np.arange(len(used))
-        rows = compact[rows]
+        step = max(1 << 16, nnz // BLOCK_FRACTION)  # in place, by blocks: np.take would
+        for j in range(0, nnz, step):  # make int64 and output copies of all the indices
+            indices[j:j + step] = compact[indices[j:j + step]]
         del compact
-        C = sp.csr_matrix((vals, (rows, cols)), shape=(len(used), 2 * npv))
+        C = sp.csc_matrix((data, indices, indptr), shape=(len(used), 2 * npv), copy=False)
         return C, used
 
     C, used = constraint_matrix()
@@ -465,28 +489,58 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     pb, kb = np.divmod(used[integ] - base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
     del res, integ, pb, kb  # not needed past the target (16 B per particle less)
-    S = _weighted_gram(C, pair_weights())
-    del C  # assembled again for the update, after the factors are gone (peak memory)
-    # hand C's freed assembly back before the factors allocate (they are mmap'ed and do not
-    # reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
-    release_freed_memory()
-    if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
-        eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
-        S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
-        lam = _solve_by_components(S, target, eps)
-        del S
-    else:
-        d = S.diagonal()
-        lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
-                         M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
-        del S
-    C, _ = constraint_matrix(used)
+    lam = None
+    if len(used) <= MATRIX_FREE_ROWS:
+        lam = _solve_matrix_free(C, pair_weights(), target)
+    if lam is None:
+        C = C.tocsr()  # the rows of C, for the products of S (the CSC arrays are freed)
+        S = _weighted_gram(C, pair_weights())
+        del C  # assembled again for the update, after the factors are gone (peak memory)
+        # hand C's freed assembly back before the factors allocate (they are mmap'ed and do
+        # not reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
+        release_freed_memory()
+        if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
+            eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
+            S.setdiag(S.diagonal() + eps)  # in place: no second copy of S next to its factors
+            lam = _solve_by_components(S, target, eps)
+            del S
+        else:
+            d = S.diagonal()
+            lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
+                             M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
+            del S
+        C, _ = constraint_matrix(used)
     dG = (pair_weights() * (C.T @ lam)).reshape(-1, 2)
     del C, lam  # before the weights are formed again or copied (peak memory)
     Gn = np.array(G, dtype=float, copy=True) if form is None else form()
     Gn[active()[0]] += dG
     del dG
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
+
+
+def _solve_matrix_free(C, w, target):
+    """lam with C diag(w) C^T lam = target (C: CSC) by conjugate gradients on the operator,
+    with the diagonal of S = C diag(w) C^T as the preconditioner: neither S nor factors are
+    formed, so the set-up holds nothing beyond C (plate 50 x 50, NumPy allocations traced:
+    the model's set-up peak 2.80 -> 1.60 kB per particle with C assembled column by column,
+    about the solver's own 1.56; resident, SuperLU's factors included: 3.1 -> 1.9 kB).
+    The system is singular and consistent on flat sets (6 dependent rows); conjugate gradients
+    from zero stay in the range of S. None if they do not reach a relative residual of 1e-13
+    within MATRIX_FREE_ITERATIONS (the caller then factorises S)."""
+    Ct = C.T  # a view of the same arrays: no copy
+    m, k = C.shape
+    diag = np.zeros(m)  # diag(S) = sum_j w_j C_ij^2, by blocks of columns of C (CSC)
+    cuts = np.linspace(0, k, min(GRAM_BLOCKS, max(k, 1)) + 1).astype(np.int64)
+    for j0, j1 in zip(cuts[:-1], cuts[1:]):
+        p0, p1 = C.indptr[j0], C.indptr[j1]
+        wj = np.repeat(w[j0:j1], np.diff(C.indptr[j0:j1 + 1]))
+        diag += np.bincount(C.indices[p0:p1], C.data[p0:p1] ** 2 * wj, minlength=m)
+        del wj
+    op = spla.LinearOperator((C.shape[0], C.shape[0]), matvec=lambda v: C @ (w * (Ct @ v)),
+                             dtype=float)
+    lam, info = spla.cg(op, target, rtol=1e-13, atol=0.0, maxiter=MATRIX_FREE_ITERATIONS,
+                        M=sp.diags(1.0 / np.where(diag > 0, diag, 1.0)))
+    return lam if info == 0 else None
 
 
 def _weighted_gram(C, w, blocks: int = GRAM_BLOCKS):
