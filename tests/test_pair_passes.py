@@ -119,6 +119,8 @@ def test_half_pair_hourglass_pass_matches_the_gather_form(panel_model, mode, sin
 
 
 def test_band_count_gives_bands_of_enough_chunks():
+    from sphshell.model import POOR_ORDER_CHUNKS
+    assert POOR_ORDER_CHUNKS == 2 * kernels.BAND_MIN_CHUNKS  # warned: one band, one thread
     for nc in range(1, 3000):
         nb = kernels.band_count(nc)
         assert nb >= 1 and nb & (nb - 1) == 0 and nb <= kernels.MAX_BANDS

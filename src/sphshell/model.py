@@ -48,7 +48,9 @@ DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacing
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
 INTEGRATION_TOLERANCE = 1e-10  # |R_b - B_b| / spacing_b below which a particle needs no correction
 FLAT_LIMIT = 1e-2  # largest h |grad N| of a model whose weights get the integration correction
-POOR_ORDER_CHUNKS = 4  # fewer chunks of NeighbourList.chunks in a parallel-sized model: warned
+# fewer chunks of NeighbourList.chunks in a parallel-sized model: warned (one band of the fused
+# force pass, sphshell.kernels.band_count, which then runs on one thread)
+POOR_ORDER_CHUNKS = 8
 MAX_COMPONENTS = 16  # more connected components in S: factorised as one matrix
 GRAM_BLOCKS = 8  # column blocks of the integration correction's S = C W C^T (peak memory)
 DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a sparse LU
@@ -735,7 +737,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     if n >= PARALLEL_FROM and len(nb.chunks) - 1 < POOR_ORDER_CHUNKS:
         warnings.warn(f"{source}: the particle order is not banded (neighbours up to "
                       f"{int(np.max(np.abs(nb.idx - nb.owner)))} indices apart in {n}): the "
-                      "time loop's hourglass pass runs on one thread and the neighbour passes "
+                      "time loop's force pass runs on one thread and the neighbour passes "
                       "lose cache locality; number the particles along the surface (the mesh "
                       "reader does: reverse Cuthill-McKee)", stacklevel=2)
     W = np.empty(len(nb.idx))
