@@ -214,7 +214,6 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
         timed_batch(warm, k, 2)
     del warm
     warm_factorised_correction(shape)
-    release_freed_memory()  # the warm-up's freed heap goes back: the set-up cannot reuse it
     reset_peak_resident()
     base = resident_bytes()
     # as a run sets up: with the global time-step estimate (its products allocate while the

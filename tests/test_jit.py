@@ -1,7 +1,8 @@
 """Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
-process compiles the force pass, this one the parts of the step loop, and the step loop then
-loads the force pass from the cache; every kernel ends with one compiled signature (the
-warm-up calls use the step loop's argument types), and a warm cache starts nothing."""
+process compiles the force pass and then what a run calls outside the step loop, this one the
+parts of the step loop, and the step loop then loads the force pass from the cache; every
+kernel ends with one compiled signature (the warm-up calls use the step loop's argument types),
+and a warm cache starts nothing."""
 
 import json
 import os
@@ -32,11 +33,14 @@ CHILD = textwrap.dedent("""
     did = jit.precompile_explicit(threads)
     from sphshell.explicit import ExplicitSettings, ExplicitSolver
     model, conditions = jit._tiny_problem()
-    ExplicitSolver(model, conditions, ExplicitSettings(duration=1e-3, threads=threads)).step(2)
+    solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1e-3, threads=threads))
+    solver.step(2)
+    solver.resultants()
     parts = [kernels._advance[k], kernels._internal_forces[k], kernels._constrain,
              kernels._integrate_velocities[k], kernels._update_configuration[k],
              kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k],
-             kernels.perturbed_configuration, kernels.add_generalized_forces]
+             kernels.perturbed_configuration, kernels.add_generalized_forces,
+             kernels._strains_and_resultants[k]]
     print(json.dumps({"cold_before": cold_before, "did": did,
                       "cold_after": jit.explicit_kernels_cold(threads),
                       "compiled": compiled,
@@ -64,9 +68,15 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert cold["cold_before"] and cold["did"] and not cold["cold_after"]
     # the force pass was compiled by the helper process and loaded here from the cache
     assert "_internal_forces_py_serial" not in cold["compiled"]
-    assert "_strains_loop_serial" not in cold["compiled"]
+    assert "_bands_loop_serial" not in cold["compiled"]
+    assert "_strains_range" not in cold["compiled"]
     assert "_advance_py_serial" in cold["compiled"]
     assert "_constrain" in cold["compiled"]
+    # and what the run calls outside the step loop: the time-step estimate's products and the
+    # field output's resultants
+    for name in ("perturbed_configuration", "add_generalized_forces",
+                 "_strains_and_resultants_py_serial"):
+        assert name not in cold["compiled"], name
 
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):

@@ -180,3 +180,38 @@ def test_matrix_free_correction_falls_back_to_the_factorisation(monkeypatch):
     monkeypatch.setattr(model, "MATRIX_FREE_ITERATIONS", 2)
     fallback = model_from_geometry(g, 1.0, STEEL)
     assert np.array_equal(fallback.grad_weights, factorised.grad_weights)
+
+
+def test_matrix_free_correction_gives_up_early_on_a_nearly_flat_curved_set(monkeypatch):
+    """The Euler column with its imperfection (L/1000) is nearly flat: its correction system is
+    slightly inconsistent, and conjugate gradients diverge after a while. They are abandoned
+    within a few hundred iterations (the residual is watched), not after MATRIX_FREE_ITERATIONS,
+    and the factorised solution is used: the same weights as with the factorisation alone."""
+    import scipy.sparse.linalg as spla
+
+    import sphshell.model as model
+
+    iterations = []
+    cg = spla.cg
+
+    def counting_cg(A, b, **kwargs):
+        inner = kwargs["callback"]
+
+        def callback(x):
+            iterations.append(1)
+            inner(x)
+        kwargs["callback"] = callback
+        return cg(A, b, **kwargs)
+
+    monkeypatch.setattr(model.spla, "cg", counting_cg)
+    g = rectangular_plate(200.0, 10.0, 50, 5)  # the paper's column, 0.2 mm mode-1 imperfection
+    x = g.positions[:, 0]
+    g.positions[:, 2] = 0.1 * (1.0 - np.cos(2.0 * np.pi * x / 200.0))
+    slope = 0.1 * 2.0 * np.pi / 200.0 * np.sin(2.0 * np.pi * x / 200.0)
+    g.normals[:] = np.stack([-slope, 0.0 * slope, 1.0 + 0.0 * slope], axis=1)
+    g.normals[:] /= np.linalg.norm(g.normals, axis=1, keepdims=True)
+    free = model_from_geometry(g, 1.0, STEEL)
+    assert 0 < len(iterations) <= 2 * model.MATRIX_FREE_STALL
+    monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 0)
+    factorised = model_from_geometry(g, 1.0, STEEL)
+    assert np.array_equal(free.grad_weights, factorised.grad_weights)

@@ -207,8 +207,9 @@ def default_threads(n: int) -> int:
 def hourglass_pair_stiffness(model: Model) -> np.ndarray:
     """(npairs,) k_ab = C_m A_a A_b W_ab / r_ab^2: the membrane rigidity spread over the kernel.
 
-    The time loop forms it pair by pair (in :func:`sphshell.kernels.hourglass_and_viscosity`); this
-    array, the same numbers, is computed on demand for the tangent.
+    The time loop forms it pair by pair (in the hourglass pass, :func:`sphshell.kernels.
+    hourglass_and_viscosity`); this array, the same numbers, is computed on demand for the
+    tangent.
     """
     nb = model.neighbours
     X, A, W = model.positions, model.areas, model.pair_kernel
@@ -299,6 +300,21 @@ def force_call_arguments(mech: Mechanics, x, v, d, ws: Workspace) -> tuple:
             np.ascontiguousarray(d, float), m.positions, m.normals, *mech.force_args(),
             ws.grad_x, ws.grad_d, ws.P, ws.Q, ws.S, ws.resultants, ws.strains, ws.energy,
             ws.f_visc, ws.e_hg, ws.f_cons, ws.tau)
+
+
+def resultants_of(model: Model, x, d) -> np.ndarray:
+    """(n, 8) stress resultants N11 N22 N12 M11 M22 M12 T1 T2 (local frames) of the
+    configuration (x, d): pass 1 of the internal forces with no force outputs, on numba's
+    current thread count."""
+    m = model
+    mat, nb = m.material, m.neighbours
+    res = np.empty((m.n, 8))
+    none2, none1 = np.empty((0, 3, 2)), np.empty((0, 3))
+    kernels.strains_and_resultants(
+        x, d, nb.ptr, nb.idx, m.grad_weights, m.to_local, m.metric_ref, m.curvature_ref,
+        m.shear_ref, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor, none2, none2, none2,
+        none2, none1, res, np.empty((0, 8)), np.empty(0))
+    return res
 
 
 def solver_threads(settings: ExplicitSettings, n: int) -> int:
@@ -780,16 +796,8 @@ class ExplicitSolver:
         """(n, 8) stress resultants N11 N22 N12 M11 M22 M12 T1 T2 (local frames) of the current
         state, formed on demand (the time loop does not keep them) by pass 1 of the internal
         forces with no force outputs (the workspace is left as it is)."""
-        m, st = self.model, self.state
-        mat, nb = m.material, m.neighbours
-        res = np.empty((m.n, 8))
-        none2, none1 = np.empty((0, 3, 2)), np.empty((0, 3))
         numba.set_num_threads(self.threads)
-        kernels.strains_and_resultants(
-            st.x, st.d, nb.ptr, nb.idx, m.grad_weights, m.to_local, m.metric_ref,
-            m.curvature_ref, m.shear_ref, m.areas, m.thickness, mat.E, mat.nu, mat.shear_factor,
-            none2, none2, none2, none2, none1, res, np.empty((0, 8)), np.empty(0))
-        return res
+        return resultants_of(self.model, self.state.x, self.state.d)
 
     def refresh_forces(self):
         """Recompute the forces of the current state (after a restore)."""

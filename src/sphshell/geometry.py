@@ -317,7 +317,7 @@ def annular_plate(r_inner: float, r_outer: float, n_radial: int, n_circ: int,
     j = k/2 for even k, n_circ - 1 - (k - 1)/2 for odd k), so that the lines j = 0 and
     n_circ - 1, neighbours across the wrap, are stored together and every particle's neighbours
     lie within a few lines of it in the arrays (banded neighbour lists: the time loop's parallel
-    hourglass pass needs them, NeighbourList.chunks). With slit=True the ring is cut
+    force pass needs them, NeighbourList.chunks). With slit=True the ring is cut
     along the +x radius: the angles are 2*pi*j/(n_circ - 1), so the lines j = 0 (slit face
     at angle 0, set 'slit0') and j = n_circ - 1 (face at angle 2*pi, set 'slit1') coincide
     in space but are distinct particles, not connected by any cell (n_circ - 1 cells around).

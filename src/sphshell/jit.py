@@ -7,15 +7,16 @@ after the other: numba holds a global lock while it compiles, so threads cannot 
 :func:`precompile_explicit` splits it between two processes when the cache is cold:
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or
-   parallel, :mod:`sphshell.kernels`) on a tiny model and writes it to the cache (the CLI
-   starts it as soon as the case file is read, :func:`start_early`, so that the model's
-   set-up runs beside it);
+   parallel, :mod:`sphshell.kernels`) on a tiny model, writes it to the cache and says so on
+   its standard output, then compiles what a run calls outside the step loop (the time-step
+   estimate's products, the field output's resultants); the CLI starts it as soon as the case
+   file is read, :func:`start_early`, so that the model's set-up runs beside it;
 2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
-   energy pass, configuration update, normal filter) and the time-step estimate's products by
-   calling them on the same tiny model with the argument types the step loop and the estimate
-   pass;
-3. once the helper is done, the step loop itself is compiled; its force pass is then loaded
-   from the cache instead of being compiled a second time.
+   energy pass, configuration update, normal filter) by calling them on the same tiny model
+   with the argument types the step loop passes;
+3. once the force pass is in the cache, the step loop itself is compiled here (its force pass
+   is loaded from the cache instead of being compiled a second time) while the helper
+   finishes; then this process waits for the helper.
 
 The results do not depend on any of this (the same functions are compiled, only where and
 when). If the helper fails or is slow, this process compiles what is missing itself. With a
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import math
 import os
+import select
 import subprocess
 import sys
 from pathlib import Path
@@ -36,12 +38,13 @@ import numpy as np
 from . import kernels
 from .boundary import Force, PrescribedDisplacement, Support, compile_boundary, ramp
 from .explicit import (ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace,
-                       force_call_arguments)
+                       force_call_arguments, resultants_of)
 from .geometry import rectangular_plate
 from .material import ElasticMaterial
 from .model import model_from_geometry
 
 HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
+FORCES_READY = "forces"  # the helper's line once the force pass is in the cache
 
 
 def cache_is_cold(dispatcher) -> bool:
@@ -80,8 +83,7 @@ def compile_forces(args: tuple, threads: int) -> None:
 def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        threads: int) -> None:
     """Compile the functions the step loop calls, other than the force pass, with the argument
-    types of its calls (:func:`sphshell.kernels._advance_py`), and those of the time-step
-    estimate's products."""
+    types of its calls (:func:`sphshell.kernels._advance_py`)."""
     numba.set_num_threads(threads)
     k = _variant(threads)
     m, b, st = mech.model, boundary, state
@@ -104,12 +106,21 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     nb = m.neighbours
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
                               m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
-    # and the products of the time-step estimate (explicit.stiffness_product)
+
+
+def compile_outside_step(mech: Mechanics, state: State, ws: Workspace, threads: int) -> None:
+    """Compile what a run calls outside the step loop: the products of the time-step estimate
+    (explicit.stiffness_product) and the resultants of the field output
+    (explicit.resultants_of), with the argument types of their calls."""
+    numba.set_num_threads(threads)
+    m, st = mech.model, state
+    dt = 1e-6
     z = np.zeros((m.n, 5))
     none = np.empty((0, 3, 3))  # no rotations: the axes of the reference state
     kernels.perturbed_configuration(m.positions, m.normals, none, m.tangent1, z, mech.mass,
                                     mech.inertia, dt, np.empty((m.n, 3)), np.empty((m.n, 3)))
     kernels.add_generalized_forces(ws.f_cons, ws.tau, m.normals, none, m.tangent1, 1.0, z)
+    resultants_of(m, st.x, st.d)
 
 
 def _start_helper(threads: int) -> subprocess.Popen:
@@ -119,7 +130,19 @@ def _start_helper(threads: int) -> subprocess.Popen:
     src = str(Path(__file__).resolve().parents[1])  # import this very package in the helper
     env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
     return subprocess.Popen([sys.executable, "-m", "sphshell.jit", str(int(threads))],
-                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+
+
+def _wait_for_forces(proc: subprocess.Popen) -> None:
+    """Wait until the helper has written the force pass to the cache (it says so on its
+    standard output), has exited, or HELPER_TIMEOUT_S have passed."""
+    try:
+        ready, _, _ = select.select([proc.stdout], [], [], HELPER_TIMEOUT_S)
+    except (OSError, ValueError):  # no select on pipes (Windows): wait for the helper's end
+        _wait(proc)
+        return
+    if ready:
+        proc.stdout.readline()  # FORCES_READY, or "" if the helper has ended
 
 
 def _wait(proc: subprocess.Popen) -> None:
@@ -192,11 +215,17 @@ def precompile_explicit(threads: int) -> bool:
     ws = Workspace.allocate(model.n, outputs=False)
     compile_step_parts(mech, boundary, state, ws, threads)
     if proc is not None:
-        _wait(proc)
-    # the step loop: its force pass now comes from the cache (or is compiled here)
+        _wait_for_forces(proc)
+    # the step loop: its force pass now comes from the cache (or is compiled here), while the
+    # helper compiles what is called outside the loop
     solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1.0, threads=threads),
                             global_estimate=False)
     solver.step(1)
+    if proc is not None:
+        _wait(proc)
+    if any(cache_is_cold(f) for f in (kernels.perturbed_configuration,
+                                      kernels.add_generalized_forces)):
+        compile_outside_step(mech, state, ws, threads)  # the helper did not: here
     return True
 
 
@@ -205,8 +234,10 @@ def _helper_main(argv) -> int:
     model, _ = _tiny_problem()
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     st = State.reference(model)
-    compile_forces(force_call_arguments(mech, st.x, st.v, st.d,
-                                        Workspace.allocate(model.n, outputs=False)), threads)
+    ws = Workspace.allocate(model.n, outputs=False)
+    compile_forces(force_call_arguments(mech, st.x, st.v, st.d, ws), threads)
+    print(FORCES_READY, flush=True)  # the step loop can now be compiled (precompile_explicit)
+    compile_outside_step(mech, st, ws, threads)
     return 0
 
 

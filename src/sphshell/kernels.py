@@ -43,8 +43,8 @@ Performance notes. Each per-particle loop exists twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
 that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`). The
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
-started (a few microseconds each, seven per step, noticeable in small models), and a one-thread
-run compiles serial code only (the parallel chain more than doubled the cold-start compilation
+started (a few microseconds each, six to eight per step, noticeable in small models), and a
+one-thread run compiles serial code only (the parallel chain more than doubled the cold-start compilation
 of the paper's column). The arithmetic of a particle is identical in both, so the state does
 not depend on the thread count (tested bit for bit); the energy sums of a step are prange
 reductions, whose order (hence last bits) does, and with them the kinetic-damping restarts of

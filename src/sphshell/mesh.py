@@ -113,8 +113,9 @@ def read_surface_mesh(path, *, orient: bool = True, file_format: str | None = No
     the file's node order (a history's "index within the set" names the same node as in file
     order); the random imperfection draws its values in particle order. Mesh generators often
     number boundary nodes first, which puts neighbours at opposite ends of the arrays: the time
-    loop's hourglass pass then finds one or two chunks of NeighbourList.chunks and runs on one
-    thread, and the gathers lose their cache locality.
+    loop's force pass then finds one or two chunks of NeighbourList.chunks, one band
+    (sphshell.kernels.band_count), and runs on one thread, and the passes lose their cache
+    locality.
 
     Orientation: a cell's normal follows the right-hand rule of its node order. With
     orient=True (default) the cells of each connected part are made consistent with the

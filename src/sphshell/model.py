@@ -59,6 +59,12 @@ DIRECT_INTEGRATION_ROWS = 200_000  # above: conjugate gradients instead of a spa
 # 6 008 rows, 274 iterations; 9 408, 1 300; 18 928, no convergence in 5 000)
 MATRIX_FREE_ROWS = 10_000
 MATRIX_FREE_ITERATIONS = 2_000
+# every MATRIX_FREE_CHECK iterations the true residual is formed: conjugate gradients that have
+# not lowered it for MATRIX_FREE_STALL iterations, or let it grow tenfold, are abandoned (the
+# slightly inconsistent systems of nearly flat curved sets: 50 x 5 column with its imperfection,
+# residual 1.8e-4 at iteration 50, 3e4 at 2 000)
+MATRIX_FREE_CHECK = 10
+MATRIX_FREE_STALL = 200
 MIN_CORRECTION_EIGENVALUE = 1e-3  # smallest admissible eigenvalue of the Eq. (5) matrix (~1 inside)
 
 
@@ -166,7 +172,8 @@ class Model:
         """(npairs, 3) X_b - X_a in the basis [A1, A2, N] of a (computed on demand).
 
         The same products and sums, in the same order, as the hourglass pass of the time
-        loop (:func:`sphshell.kernels.hourglass_and_viscosity`), which forms them on the fly.
+        loop (:func:`sphshell.kernels.hourglass_and_viscosity`, the time loop's fused pass
+        included), which forms them on the fly.
         """
         out = np.empty((len(self.neighbours.idx), 3))
         X, Binv = self.positions, self.basis_ref_inverse
@@ -526,9 +533,12 @@ def _solve_matrix_free(C, w, target):
     formed, so the set-up holds nothing beyond C (plate 50 x 50, NumPy allocations traced:
     the model's set-up peak 2.80 -> 1.60 kB per particle with C assembled column by column,
     about the solver's own 1.56; resident, SuperLU's factors included: 3.1 -> 1.9 kB).
-    The system is singular and consistent on flat sets (6 dependent rows); conjugate gradients
-    from zero stay in the range of S. None if they do not reach a relative residual of 1e-13
-    within MATRIX_FREE_ITERATIONS (the caller then factorises S)."""
+    The system is singular and consistent on flat sets (6 dependent rows); what the iterates
+    gain in the null space of S (that of C^T, as w > 0) does not reach dG = w C^T lam. On
+    nearly flat curved sets it is slightly inconsistent and the iterations diverge after a
+    while. None (the caller then factorises S) if they do not reach a relative residual of
+    1e-13 within MATRIX_FREE_ITERATIONS, stall or diverge (MATRIX_FREE_CHECK,
+    MATRIX_FREE_STALL), or if the true residual of the result exceeds 1e-11."""
     Ct = C.T  # a view of the same arrays: no copy
     m, k = C.shape
     diag = np.zeros(m)  # diag(S) = sum_j w_j C_ij^2, by blocks of columns of C (CSC)
@@ -540,9 +550,31 @@ def _solve_matrix_free(C, w, target):
         del wj
     op = spla.LinearOperator((C.shape[0], C.shape[0]), matvec=lambda v: C @ (w * (Ct @ v)),
                              dtype=float)
-    lam, info = spla.cg(op, target, rtol=1e-13, atol=0.0, maxiter=MATRIX_FREE_ITERATIONS,
-                        M=sp.diags(1.0 / np.where(diag > 0, diag, 1.0)))
-    return lam if info == 0 else None
+    norm_b = float(np.linalg.norm(target))
+    watch = {"it": 0, "best": np.inf, "at": 0}
+
+    def check(lam):  # the true residual, every MATRIX_FREE_CHECK iterations
+        watch["it"] += 1
+        if watch["it"] % MATRIX_FREE_CHECK:
+            return
+        r = float(np.linalg.norm(op.matvec(lam) - target))
+        if r < watch["best"]:
+            watch["best"], watch["at"] = r, watch["it"]
+        elif r > 10.0 * watch["best"] or watch["it"] - watch["at"] > MATRIX_FREE_STALL:
+            raise _NoConvergence
+
+    try:
+        lam, info = spla.cg(op, target, rtol=1e-13, atol=0.0, maxiter=MATRIX_FREE_ITERATIONS,
+                            M=sp.diags(1.0 / np.where(diag > 0, diag, 1.0)), callback=check)
+    except _NoConvergence:
+        return None
+    if info != 0 or np.linalg.norm(op.matvec(lam) - target) > 1e-11 * norm_b:
+        return None
+    return lam
+
+
+class _NoConvergence(Exception):
+    """Conjugate gradients that stall or diverge (:func:`_solve_matrix_free`)."""
 
 
 def _weighted_gram(C, w, blocks: int = GRAM_BLOCKS):

@@ -64,12 +64,13 @@ class NeighbourList:
         (a, b) with b > a has b in the chunk of a or in the next one.
 
         A pass that visits each pair once, from its lower particle, and adds to both ends
-        (the hourglass pass) then runs the even chunks in parallel and then the odd ones: two
-        chunks of one colour never write to the same particle. The boundaries depend on the
-        lists only (at least CHUNK_TARGET particles per chunk, more where the lists' bandwidth
-        asks for it), never on the thread count, so such a pass does the same arithmetic in
-        the same order on any number of threads. Lists of a poorly ordered model (bandwidth
-        near n) give one or two chunks: the pass is then serial.
+        (the hourglass pass) can then run the even chunks in parallel and then the odd ones:
+        two chunks of one colour never write to the same particle; the time loop's fused force
+        pass runs the chunks in bands instead (sphshell.kernels.band_count). The boundaries
+        depend on the lists only (at least CHUNK_TARGET particles per chunk, more where the
+        lists' bandwidth asks for it), never on the thread count, so such a pass does the same
+        arithmetic in the same order on any number of threads. Lists of a poorly ordered model
+        (bandwidth near n) give one or two chunks: the passes are then serial.
         """
         out = np.empty((len(self.ptr) - 1) // CHUNK_TARGET + 2, dtype=np.int64)
         m = _two_colour_chunks(self.ptr, self.idx, CHUNK_TARGET, out)
