@@ -1,6 +1,6 @@
 """Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
-process compiles the force pass and then what a run calls outside the step loop, this one the
-parts of the step loop, and the step loop then loads the force pass from the cache; every
+process compiles the force pass and then the field output's resultants, this one the parts of
+the step loop, and the step loop then loads the force pass from the cache; every
 kernel ends with one compiled signature (the warm-up calls use the step loop's argument types),
 and a warm cache starts nothing."""
 
@@ -72,11 +72,8 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert "_strains_range" not in cold["compiled"]
     assert "_advance_py_serial" in cold["compiled"]
     assert "_constrain" in cold["compiled"]
-    # and what the run calls outside the step loop: the time-step estimate's products and the
-    # field output's resultants
-    for name in ("perturbed_configuration", "add_generalized_forces",
-                 "_strains_and_resultants_py_serial"):
-        assert name not in cold["compiled"], name
+    # and the field output's resultants, which the step loop does not call
+    assert "_strains_and_resultants_py_serial" not in cold["compiled"]
 
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):

@@ -8,12 +8,13 @@ after the other: numba holds a global lock while it compiles, so threads cannot 
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or
    parallel, :mod:`sphshell.kernels`) on a tiny model, writes it to the cache and says so on
-   its standard output, then compiles what a run calls outside the step loop (the time-step
-   estimate's products, the field output's resultants); the CLI starts it as soon as the case
-   file is read, :func:`start_early`, so that the model's set-up runs beside it;
+   its standard output, then compiles the field output's resultants (a pass the step loop
+   does not call); the CLI starts it as soon as the case file is read, :func:`start_early`,
+   so that the model's set-up runs beside it;
 2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
-   energy pass, configuration update, normal filter) by calling them on the same tiny model
-   with the argument types the step loop passes;
+   energy pass, configuration update, normal filter) and the time-step estimate's products by
+   calling them on the same tiny model with the argument types the step loop and the estimate
+   pass;
 3. once the force pass is in the cache, the step loop itself is compiled here (its force pass
    is loaded from the cache instead of being compiled a second time) while the helper
    finishes; then this process waits for the helper.
@@ -83,7 +84,8 @@ def compile_forces(args: tuple, threads: int) -> None:
 def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        threads: int) -> None:
     """Compile the functions the step loop calls, other than the force pass, with the argument
-    types of its calls (:func:`sphshell.kernels._advance_py`)."""
+    types of its calls (:func:`sphshell.kernels._advance_py`), and those of the time-step
+    estimate's products."""
     numba.set_num_threads(threads)
     k = _variant(threads)
     m, b, st = mech.model, boundary, state
@@ -106,21 +108,12 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     nb = m.neighbours
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
                               m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
-
-
-def compile_outside_step(mech: Mechanics, state: State, ws: Workspace, threads: int) -> None:
-    """Compile what a run calls outside the step loop: the products of the time-step estimate
-    (explicit.stiffness_product) and the resultants of the field output
-    (explicit.resultants_of), with the argument types of their calls."""
-    numba.set_num_threads(threads)
-    m, st = mech.model, state
-    dt = 1e-6
+    # and the products of the time-step estimate (explicit.stiffness_product)
     z = np.zeros((m.n, 5))
     none = np.empty((0, 3, 3))  # no rotations: the axes of the reference state
     kernels.perturbed_configuration(m.positions, m.normals, none, m.tangent1, z, mech.mass,
                                     mech.inertia, dt, np.empty((m.n, 3)), np.empty((m.n, 3)))
     kernels.add_generalized_forces(ws.f_cons, ws.tau, m.normals, none, m.tangent1, 1.0, z)
-    resultants_of(m, st.x, st.d)
 
 
 def _start_helper(threads: int) -> subprocess.Popen:
@@ -223,9 +216,6 @@ def precompile_explicit(threads: int) -> bool:
     solver.step(1)
     if proc is not None:
         _wait(proc)
-    if any(cache_is_cold(f) for f in (kernels.perturbed_configuration,
-                                      kernels.add_generalized_forces)):
-        compile_outside_step(mech, state, ws, threads)  # the helper did not: here
     return True
 
 
@@ -237,7 +227,8 @@ def _helper_main(argv) -> int:
     ws = Workspace.allocate(model.n, outputs=False)
     compile_forces(force_call_arguments(mech, st.x, st.v, st.d, ws), threads)
     print(FORCES_READY, flush=True)  # the step loop can now be compiled (precompile_explicit)
-    compile_outside_step(mech, st, ws, threads)
+    numba.set_num_threads(threads)
+    resultants_of(model, st.x, st.d)  # the field output's (explicit.resultants_of)
     return 0
 
 
