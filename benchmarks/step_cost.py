@@ -192,7 +192,10 @@ def warm_factorised_correction(shape: str) -> None:
     for plates of more than a few thousand particles; the tiny one is solved matrix-free,
     sphshell.model.MATRIX_FREE_ROWS): the first use of SuperLU and of the BLAS it calls
     allocates about 2.6 MB for the rest of the process, a fixed cost like the compiled kernels.
-    Without it the 25 000 plate's peak counted that: 1.47 -> 1.57 kB per particle."""
+    Without it the 25 000 plate's peak counted that: 1.47 -> 1.57 kB per particle. It runs
+    before the usual warm-up, so that the heap the measured set-up starts from is the one the
+    usual warm-up leaves (after it instead: the 2 500 cylinder, which has no correction,
+    1.18 -> 1.53 kB per particle, allocator state alone)."""
     import sphshell.model as model_module
     saved = model_module.MATRIX_FREE_ROWS
     model_module.MATRIX_FREE_ROWS = 0
@@ -209,11 +212,11 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     # estimate runs on the measured build's thread count, whose force-pass variant it loads
     # (on 1 thread the 2-thread variant was loaded in the measured set-up: about 1.5 MB, 0.6
     # kB per particle of the cylinder at N = 2 500)
+    warm_factorised_correction(shape)
     warm = build(50, thread_counts[-1], shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(warm, k, 2)
     del warm
-    warm_factorised_correction(shape)
     reset_peak_resident()
     base = resident_bytes()
     # as a run sets up: with the global time-step estimate (its products allocate while the
