@@ -188,7 +188,7 @@ def available_bytes() -> float:
 
 
 def warm_factorised_correction(shape: str) -> None:
-    """Build the tiny warm-up model once more with its integration correction factorised (as
+    """Build the tiny warm-up model with its integration correction factorised (as
     for plates of more than a few thousand particles; the tiny one is solved matrix-free,
     sphshell.model.MATRIX_FREE_ROWS): the first use of SuperLU and of the BLAS it calls
     allocates about 2.6 MB for the rest of the process, a fixed cost like the compiled kernels.
