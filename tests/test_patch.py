@@ -96,12 +96,8 @@ def test_boundary_vectors_integrate_the_position_gradient():
     assert interior.sum() == 81
 
 
-def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch):
-    """The correction's linear system is regularised (flat sets have 6 dependent rows); its
-    refinement step against the unregularised system brings the constraint to roundoff. Without
-    it the residual grew with the plate (measured max |R - B| / spacing: 2.3e-12 / 2.6e-11 /
-    1.0e-10 / 5.6e-10 at 11 x 11 / 41 x 41 / 81 x 81 / 250 x 100), above the tolerance 1e-10
-    that decides which particles need a correction; with it 8e-16 / 1.1e-14 / 3.7e-14 / 2.5e-13."""
+def _residual_spy(monkeypatch):
+    """The list that receives the constraint residual of every integration correction."""
     import sphshell.model as model
     found = []
     correct = model.integration_consistent_weights
@@ -112,6 +108,18 @@ def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch)
         return G, residual
 
     monkeypatch.setattr(model, "integration_consistent_weights", spy)
+    return found
+
+
+def test_integration_constraint_holds_to_roundoff_on_a_larger_plate(monkeypatch):
+    """The correction's linear system is regularised (flat sets have 6 dependent rows); its
+    refinement step against the unregularised system brings the constraint to roundoff. Without
+    it the residual grew with the plate (measured max |R - B| / spacing: 2.3e-12 / 2.6e-11 /
+    1.0e-10 / 5.6e-10 at 11 x 11 / 41 x 41 / 81 x 81 / 250 x 100), above the tolerance 1e-10
+    that decides which particles need a correction; with it 8e-16 / 1.1e-14 / 3.7e-14 / 2.5e-13."""
+    import sphshell.model as model
+    monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 0)  # the factorised path and its refinement
+    found = _residual_spy(monkeypatch)
     model_from_geometry(rectangular_plate(40.0, 40.0, 81, 81), 1.0, STEEL)
     assert len(found) == 1 and found[0] < 1e-12
 
@@ -147,15 +155,7 @@ def test_matrix_free_and_factorised_corrections_agree(monkeypatch, irregular, or
     the integration constraint to roundoff."""
     import sphshell.model as model
     g = _patch(irregular)
-    found = []
-    correct = model.integration_consistent_weights
-
-    def spy(*args, **kwargs):
-        G, residual = correct(*args, **kwargs)
-        found.append(residual)
-        return G, residual
-
-    monkeypatch.setattr(model, "integration_consistent_weights", spy)
+    found = _residual_spy(monkeypatch)
     gram = model._weighted_gram
     grams = []
     monkeypatch.setattr(model, "_weighted_gram", lambda *a, **k: grams.append(1) or gram(*a, **k))
