@@ -210,7 +210,7 @@ def precompile_explicit(threads: int) -> bool:
     if proc is not None:
         _wait_for_forces(proc)
     # the step loop: its force pass now comes from the cache (or is compiled here), while the
-    # helper compiles what is called outside the loop
+    # helper compiles the field output's resultants
     solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1.0, threads=threads),
                             global_estimate=False)
     solver.step(1)
@@ -224,11 +224,10 @@ def _helper_main(argv) -> int:
     model, _ = _tiny_problem()
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     st = State.reference(model)
-    ws = Workspace.allocate(model.n, outputs=False)
-    compile_forces(force_call_arguments(mech, st.x, st.v, st.d, ws), threads)
+    compile_forces(force_call_arguments(mech, st.x, st.v, st.d,
+                                        Workspace.allocate(model.n, outputs=False)), threads)
     print(FORCES_READY, flush=True)  # the step loop can now be compiled (precompile_explicit)
-    numba.set_num_threads(threads)
-    resultants_of(model, st.x, st.d)  # the field output's (explicit.resultants_of)
+    resultants_of(model, st.x, st.d)  # the field output's, on compile_forces' thread count
     return 0
 
 

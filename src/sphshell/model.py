@@ -423,11 +423,10 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
     pairs, _, _, quad = act = active()
     npv = len(pairs)
     nm = 5 if quad.any() else 2  # the quadratic monomials for the owners with quadratic weights
-    nq = int(np.count_nonzero(quad))
     del pairs, quad, act, _
     base = 2 * nm * n
-    # row and column numbers of the constraint matrix's assembly as int32 where they fit (as
-    # scipy then stores them): 8 B per entry less, 10 entries per active pair
+    # the constraint matrix's row numbers as int32 where they fit (as scipy then stores them):
+    # 4 B per entry less, 10 or more entries per active pair
     ix = INDEX if max(base + 2 * n, 2 * npv) < np.iinfo(INDEX).max else np.int64
 
     def constraint_matrix(used=None):
