@@ -44,9 +44,9 @@ Performance notes. Each per-particle loop exists twice from the same code: with
 that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`). The
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
 started (a few microseconds each, six to eight per step, noticeable in small models), and a
-one-thread run compiles serial code only (the parallel chain more than doubled the cold-start compilation
-of the paper's column). The arithmetic of a particle is identical in both, so the state does
-not depend on the thread count (tested bit for bit); the energy sums of a step are prange
+one-thread run compiles serial code only (the parallel chain more than doubled the cold-start
+compilation of the paper's column). The arithmetic of a particle is identical in both, so the
+state does not depend on the thread count (tested bit for bit); the energy sums of a step are prange
 reductions, whose order (hence last bits) does, and with them the kinetic-damping restarts of
 dynamic relaxation, which compare two kinetic energies. Pair and neighbour indices are
 converted to unsigned integers before they index an array, so that numba emits no
@@ -69,13 +69,12 @@ instead of reading a stored (npairs, 3) array and its reverse-pair entry; it als
 hourglass pair stiffness k_ab = C_m A_a A_b W_ab / r_ab^2 from the stored kernel value (a
 division per pair, hidden behind the rest of the pair's work) and, for approaching pairs
 only, the kernel slope dW/dr of the viscosity (a square root; one division gives both 1/r and
-1/h_ab). The kernel values W_ab
-stay stored: forming them in the normal filter too (a square root and a division per pair)
-made the step about 15 % slower. Per particle, the hourglass pass leaves its force in f_cons,
-which the gather pass completes (no separate pair-force array); the filtered directors use
-v_new (free once copied to v); the loads are added to v_new load by load (no (n, 3) load
-array); grad_d, the strains and the resultants are written only when the caller passes arrays
-with rows.
+1/h_ab). The kernel values W_ab stay stored: forming them in the normal filter too (a square
+root and a division per pair) made the step about 15 % slower. Per particle, the hourglass
+pass leaves its force in f_cons, which the gather pass completes (no separate pair-force
+array); the filtered directors use v_new (free once copied to v); the loads are added to
+v_new load by load (no (n, 3) load array); grad_d, the strains and the resultants are written
+only when the caller passes arrays with rows.
 """
 
 import math
@@ -737,6 +736,20 @@ def band_count(nchunks):
     return nb
 
 
+@njit(cache=True)
+def _band_bounds(nc, nb, r):
+    """(s, e, k_end, g_lo, g_hi) of band r of nb over nc chunks: its chunks s <= c < e; the
+    chunks whose pass 2 it runs itself, s <= k < k_end (the last one's, which adds to the next
+    band's first chunk, waits for the edge phase when a band follows); and those whose pass 3
+    it runs itself, g_lo <= g < g_hi (the two chunks beside each edge with another band read
+    what the edge phase adds: they wait for the last phase)."""
+    s = r * nc // nb
+    e = (r + 1) * nc // nb
+    first = r == 0
+    last = r == nb - 1
+    return s, e, e if last else e - 1, s if first else s + 2, e if last else e - 2
+
+
 def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                 shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
                 mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
@@ -744,10 +757,7 @@ def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, c
     nc = chunks.shape[0] - 1
     nb = band_count(nc)
     for r in prange(nb):
-        s = r * nc // nb
-        e = (r + 1) * nc // nb
-        head = 2 if r > 0 else 0  # gathers left to the last phase at the band's start
-        tail = 1 if r < nb - 1 else 0  # the hourglass of the last chunk: the edge phase
+        s, e, k_end, g_lo, g_hi = _band_bounds(nc, nb, r)
         for c in range(s, e + 2):
             if c < e:  # pass 1 on chunk c
                 lo, hi = chunks[c], chunks[c + 1]
@@ -756,12 +766,12 @@ def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, c
                                energy)
                 _hourglass_zero_range(lo, hi, f_cons, f_visc, e_hg)
             k = c - 1  # pass 2 on chunk c - 1: needs grad x of chunks c - 1 and c
-            if s <= k < e - tail:
+            if s <= k < k_end:
                 _hourglass_chunk(k, chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg,
                                  hg_normal, area, thick, E, nu, kshear, rho, mu_visc, c_sound,
                                  grad_x, P, S, f_cons, f_visc, e_hg)
             g = c - 2  # pass 3 on chunk c - 2: needs passes 1-2 complete on chunks c - 3 to c - 1
-            if s + head <= g < e - 2 * tail:
+            if g_lo <= g < g_hi:
                 _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
                               f_cons, tau)
 
@@ -771,22 +781,19 @@ def _band_edges_loop(chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, h
                      e_hg):
     nc = chunks.shape[0] - 1
     nb = band_count(nc)
-    for r in prange(nb - 1):  # the last chunk of band r adds to the first of band r + 1
-        _hourglass_chunk((r + 1) * nc // nb - 1, chunks, x, v, d, X, N0, ptr, idx, basis_inv,
-                         wk, h, c_hg, hg_normal, area, thick, E, nu, kshear, rho, mu_visc,
-                         c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+    for r in prange(nb - 1):  # the last chunk of band r (k_end) adds to the first of r + 1
+        _hourglass_chunk(_band_bounds(nc, nb, r)[2], chunks, x, v, d, X, N0, ptr, idx,
+                         basis_inv, wk, h, c_hg, hg_normal, area, thick, E, nu, kshear, rho,
+                         mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
 
 
 def _band_gathers_loop(d, ptr, idx, rev, chunks, G, gsum, P, Q, S, f_cons, tau):
     nc = chunks.shape[0] - 1
     nb = band_count(nc)
     for r in prange(nb):
-        s = r * nc // nb
-        e = (r + 1) * nc // nb
-        head = 2 if r > 0 else 0
-        tail = 2 if r < nb - 1 else 0
+        s, e, _, g_lo, g_hi = _band_bounds(nc, nb, r)
         for g in range(s, e):
-            if g < s + head or g >= e - tail:
+            if g < g_lo or g >= g_hi:  # the pass 3 that the band left (_band_bounds)
                 _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
                               f_cons, tau)
 
