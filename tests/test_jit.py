@@ -1,6 +1,7 @@
 """Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
-process compiles the force pass and then the field output's resultants, this one the parts of
-the step loop, and the step loop then loads the force pass from the cache; every
+process compiles the force pass and then the time-step estimate's products and the field
+output's resultants, this one its share of the force pass (the last phase's gathers) and the
+parts of the step loop, and the step loop then loads the force pass from the cache; every
 kernel ends with one compiled signature (the warm-up calls use the step loop's argument types),
 and a warm cache starts nothing."""
 
@@ -41,7 +42,11 @@ CHILD = textwrap.dedent("""
              kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k],
              kernels.perturbed_configuration, kernels.add_generalized_forces,
              kernels._strains_and_resultants[k]]
+    shared = [(kernels._band_gathers_parallel, kernels._band_gathers_serial)[k],
+              kernels._gather_range]  # compiled here, used by the helper's force pass
     print(json.dumps({"cold_before": cold_before, "did": did,
+                      "cache_entries": {d.py_func.__name__: len(d._cache._cache_file._load_index())
+                                        for d in shared},
                       "cold_after": jit.explicit_kernels_cold(threads),
                       "compiled": compiled,
                       "signatures": {d.py_func.__name__: len(d.signatures) for d in parts}}))
@@ -72,8 +77,20 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert "_strains_range" not in cold["compiled"]
     assert "_advance_py_serial" in cold["compiled"]
     assert "_constrain" in cold["compiled"]
-    # and the field output's resultants, which the step loop does not call
+    # and the time-step estimate's products and the field output's resultants, which the step
+    # loop does not call (loaded here from the cache with one signature each: the same types)
+    assert "perturbed_configuration" not in cold["compiled"]
+    assert "add_generalized_forces" not in cold["compiled"]
     assert "_strains_and_resultants_py_serial" not in cold["compiled"]
+
+
+def test_cold_cache_shares_the_force_pass(cold_then_warm):
+    cold, _ = cold_then_warm
+    # this process compiled the last phase's gathers; the helper's force pass found them in the
+    # cache: one cached signature each (a second would mean other argument types there)
+    assert "_band_gathers_loop_serial" in cold["compiled"]
+    assert "_gather_range" in cold["compiled"]
+    assert cold["cache_entries"] == {"_band_gathers_loop_serial": 1, "_gather_range": 1}
 
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):

@@ -69,6 +69,34 @@ def test_neighbour_lists_are_symmetric(plate_model):
     assert np.array_equal(nb.idx[nb.rev], nb.owner)
 
 
+def _search_cases():
+    """(positions, h) of small models: regular grids whose h puts grid distances on the
+    cut-off 2 h (ties decided by rounding), a random cloud with varying h, a curved panel."""
+    from sphshell.geometry import cylindrical_panel
+    rng = np.random.default_rng(3)
+    out = []
+    for spacing in (1.0, 0.1, 200.0 / 49.0):
+        X = rectangular_plate(29 * spacing, 19 * spacing, 30, 20).positions
+        out += [(X, np.full(len(X), f * spacing)) for f in (1.0, 1.5, 1.3, 0.5 * np.sqrt(5.0))]
+    X = rng.random((800, 3)) * [30.0, 20.0, 1.0]
+    out.append((X, 1.0 + rng.random(800)))
+    out.append((cylindrical_panel(40.0, 60.0, 2.0, 40, 30, axis="z").positions,
+                np.full(1200, 1.3 * 80.0 / 39.0)))
+    return out
+
+
+@pytest.mark.parametrize("case", range(14))
+def test_kdtree_search_gives_the_cell_search_lists(case):
+    from sphshell import neighbours as nbs
+    X, h = _search_cases()[case]
+    assert len(X) < nbs.COMPILED_SEARCH_FROM  # find_neighbours takes the k-d tree here
+    small = nbs.find_neighbours(X, h)
+    cells = nbs._cell_search(np.ascontiguousarray(X, dtype=float), h, True)
+    assert len(cells.idx) > 4 * len(X)
+    for a, b in ((small.ptr, cells.ptr), (small.idx, cells.idx), (small.rev, cells.rev)):
+        assert a.dtype == b.dtype and np.array_equal(a, b)
+
+
 def test_quadratic_weights_fall_back_to_linear_where_neighbours_are_too_few(steel):
     """gradient_order = 2 on a coarse strip (25 x 3): the corners have too few neighbours for
     the five quadratic monomials; they keep the Eq. (4)-(5) weights instead of failing, and

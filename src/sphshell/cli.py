@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
+import os
 import sys
 from pathlib import Path
 
@@ -131,5 +133,17 @@ def main(argv=None) -> int:
         return 2
 
 
+def console_main() -> None:
+    """The ``sphshell`` command: :func:`main`, then, once it has returned (every result file
+    closed, the streams flushed), the process ends without the interpreter's teardown of the
+    compiled kernels' modules, which costs about 0.4 s after a run. An exception leaves the
+    usual way (traceback, teardown)."""
+    code = main()
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(int(code or 0))
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -2,19 +2,21 @@
 
 Numba compiles a function on its first call and keeps the machine code in an on-disk cache
 (``cache=True``), so only the first run after an install or an upgrade compiles. That run
-compiles the internal-force pass (about 5 s) and the step loop with its parts (about 7 s) one
-after the other: numba holds a global lock while it compiles, so threads cannot share the work.
-:func:`precompile_explicit` splits it between two processes when the cache is cold:
+compiles the internal-force pass (about 7 s here) and the step loop with its parts (about
+8 s) one after the other: numba holds a global lock while it compiles, so threads cannot share
+the work. :func:`precompile_explicit` splits it between two processes when the cache is cold:
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or
    parallel, :mod:`sphshell.kernels`) on a tiny model, writes it to the cache and says so on
-   its standard output, then compiles the field output's resultants (a pass the step loop
-   does not call); the CLI starts it as soon as the case file is read, :func:`start_early`,
-   so that the model's set-up runs beside it;
-2. meanwhile this process compiles the parts of the step loop (velocity update, constraints,
-   energy pass, configuration update, normal filter) and the time-step estimate's products by
-   calling them on the same tiny model with the argument types the step loop and the estimate
-   pass;
+   its standard output, then compiles the time-step estimate's products and the field
+   output's resultants (what the solver's set-up and its output call, but not the step loop);
+   the CLI starts it as soon as the case file is read, :func:`start_early`, so that the
+   model's set-up runs beside it;
+2. meanwhile this process compiles its share of the force pass first (the last phase's
+   gathers, :func:`compile_force_share`, which the helper finds in the cache when it gets
+   there), then the parts of the step loop (velocity update, constraints, energy pass,
+   configuration update, normal filter) by calling them on the same tiny model with the
+   argument types the step loop passes;
 3. once the force pass is in the cache, the step loop itself is compiled here (its force pass
    is loaded from the cache instead of being compiled a second time) while the helper
    finishes; then this process waits for the helper.
@@ -26,6 +28,7 @@ warm cache (the usual case) nothing is started.
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import select
@@ -84,8 +87,7 @@ def compile_forces(args: tuple, threads: int) -> None:
 def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        threads: int) -> None:
     """Compile the functions the step loop calls, other than the force pass, with the argument
-    types of its calls (:func:`sphshell.kernels._advance_py`), and those of the time-step
-    estimate's products."""
+    types of its calls (:func:`sphshell.kernels._advance_py`)."""
     numba.set_num_threads(threads)
     k = _variant(threads)
     m, b, st = mech.model, boundary, state
@@ -108,7 +110,24 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     nb = m.neighbours
     kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
                               m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
-    # and the products of the time-step estimate (explicit.stiffness_product)
+
+
+def compile_force_share(args: tuple, threads: int) -> None:
+    """Compile the force pass's last phase for ``threads`` (the gathers beside the band edges,
+    :func:`sphshell.kernels._band_gathers_loop`, and the gather of a chunk range it shares
+    with the bands) by calling it on the force pass's arguments ``args``: this process's share
+    of the force pass, which the helper then loads from the cache."""
+    numba.set_num_threads(threads)
+    by_name = dict(zip(inspect.signature(kernels._internal_forces_py).parameters, args))
+    loop = (kernels._band_gathers_parallel, kernels._band_gathers_serial)[_variant(threads)]
+    loop(*(by_name[name] for name in inspect.signature(kernels._band_gathers_loop).parameters))
+
+
+def compile_estimate_products(mech: Mechanics, ws: Workspace) -> None:
+    """Compile the products of the time-step estimate (explicit.stiffness_product) with the
+    argument types it passes."""
+    m = mech.model
+    dt = 1e-6
     z = np.zeros((m.n, 5))
     none = np.empty((0, 3, 3))  # no rotations: the axes of the reference state
     kernels.perturbed_configuration(m.positions, m.normals, none, m.tangent1, z, mech.mass,
@@ -206,6 +225,7 @@ def precompile_explicit(threads: int) -> bool:
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     state = State.reference(model)
     ws = Workspace.allocate(model.n, outputs=False)
+    compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws), threads)
     compile_step_parts(mech, boundary, state, ws, threads)
     if proc is not None:
         _wait_for_forces(proc)
@@ -227,6 +247,8 @@ def _helper_main(argv) -> int:
     compile_forces(force_call_arguments(mech, st.x, st.v, st.d,
                                         Workspace.allocate(model.n, outputs=False)), threads)
     print(FORCES_READY, flush=True)  # the step loop can now be compiled (precompile_explicit)
+    ws = Workspace.allocate(model.n, outputs=False)
+    compile_estimate_products(mech, ws)  # the solver's set-up's, after the step loop's compile
     resultants_of(model, st.x, st.d)  # the field output's, on compile_forces' thread count
     return 0
 

@@ -301,7 +301,7 @@ strains_and_resultants = _by_threads(_strains_and_resultants, "strains_and_resul
                                      _strains_and_resultants_py.__doc__)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _spline_slope(q, inv_h):
     """dW/dr of Eq. (2) from q = r/h and 1/h (no division): sigma/h (3 (1 - q)_+^2 -
     3/4 (2 - q)_+^2), sigma = 10 / (7 pi h^2), the two pieces of Eq. (2) without branches."""
@@ -608,7 +608,7 @@ gather_forces = _by_threads(_gather_forces, "gather_forces", _gather_forces_py._
 # --------------------------------------------------------------------------------------------
 # rotations (Eqs. 24-25)
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _rodrigues_entries(t0, t1, t2):
     """Entries R00, R01, R02, R10, ..., R22 of the rotation of vector t (Eq. 25, Rodrigues).
 
@@ -633,7 +633,7 @@ def _rodrigues_entries(t0, t1, t2):
             -s * t1 + c * t0 * t2, s * t0 + c * t1 * t2, 1.0 - c * (t0 * t0 + t1 * t1))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def asin_ratio(s2):
     """asin(s) / s of s = sqrt(s2), s clipped to 1: its Taylor series in s^2 below s = 0.01
     (the first omitted term, 63 s^10 / 2816, is below 1e-21 relative), else asin itself."""
@@ -644,7 +644,7 @@ def asin_ratio(s2):
     return math.asin(min(1.0, sn)) / sn
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def rodrigues(t0, t1, t2):
     """Rotation matrix of the rotation vector t (Eq. 25, Rodrigues' formula)."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
@@ -661,7 +661,7 @@ def rodrigues(t0, t1, t2):
     return R
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _matmul3(a00, a01, a02, a10, a11, a12, a20, a21, a22,
              b00, b01, b02, b10, b11, b12, b20, b21, b22):
     """Entries of the 3x3 product A B, row by row."""
@@ -673,7 +673,7 @@ def _matmul3(a00, a01, a02, a10, a11, a12, a20, a21, a22,
             a20 * b02 + a21 * b12 + a22 * b22)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _rotated(t0, t1, t2, b00, b01, b02, b10, b11, b12, b20, b21, b22):
     """Entries of exp(t) B, row by row."""
     r00, r01, r02, r10, r11, r12, r20, r21, r22 = _rodrigues_entries(t0, t1, t2)
@@ -694,12 +694,14 @@ def rotation_vector(R):
         f = 0.5 + th * th / 12.0
         return f * w0, f * w1, f * w2
     if th > math.pi - 1e-6:  # near pi: axis from the symmetric part
-        k = np.argmax(np.array([R[0, 0], R[1, 1], R[2, 2]]))
-        ax = np.empty(3)
-        for i in range(3):
-            ax[i] = 0.5 * (R[i, k] + R[k, i]) if i != k else 0.5 * (R[k, k] + 1.0)
-        nrm = math.sqrt(ax[0] ** 2 + ax[1] ** 2 + ax[2] ** 2)
-        return th * ax[0] / nrm, th * ax[1] / nrm, th * ax[2] / nrm
+        # k: the largest diagonal entry (the first of equal ones); scalars only, no arrays (an
+        # argmax over an array costs a second of a cold start's compilation)
+        k = 0 if R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2] else (1 if R[1, 1] >= R[2, 2] else 2)
+        a0 = 0.5 * (R[0, 0] + 1.0) if k == 0 else 0.5 * (R[0, k] + R[k, 0])
+        a1 = 0.5 * (R[1, 1] + 1.0) if k == 1 else 0.5 * (R[1, k] + R[k, 1])
+        a2 = 0.5 * (R[2, 2] + 1.0) if k == 2 else 0.5 * (R[2, k] + R[k, 2])
+        f = th / math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        return f * a0, f * a1, f * a2
     f = th / (2.0 * math.sin(th))
     return f * w0, f * w1, f * w2
 
@@ -1193,7 +1195,7 @@ advance = _by_threads(_advance, "advance", _advance_py.__doc__)
 # --------------------------------------------------------------------------------------------
 # products of the linearised model (time-step estimate): no temporaries of the model's size
 # --------------------------------------------------------------------------------------------
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _axes_entries(a, d, R, t1):
     """The rotation axes e_1, e_2 of particle a as :func:`sphshell.tangent.rotation_axes`
     forms them, the same operations in the same order (bit for bit with NumPy 2.4: its sums

@@ -19,12 +19,12 @@ All three are exactly zero under any rigid motion (they are built from dot produ
 from numba import njit
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def dot3(a0, a1, a2, b0, b1, b2):
     return a0 * b0 + a1 * b1 + a2 * b2
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def to_local_tensor(K00, K01, K10, K11, e00, e11, e01):
     """Eq. (18): local components K^T e K of a symmetric covariant 2x2 tensor e."""
     # (K^T e K)_ij = K_ai e_ab K_bj
@@ -35,7 +35,7 @@ def to_local_tensor(K00, K01, K10, K11, e00, e11, e01):
     return (K00 * m00 + K10 * m10, K01 * m01 + K11 * m11, K00 * m01 + K10 * m11)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def to_contravariant_tensor(K00, K01, K10, K11, s00, s11, s01):
     """K s K^T: covariant-basis (contravariant) components of a local symmetric tensor s.
 
@@ -48,7 +48,7 @@ def to_contravariant_tensor(K00, K01, K10, K11, s00, s11, s01):
     return (m00 * K00 + m01 * K01, m10 * K10 + m11 * K11, m00 * K10 + m01 * K11)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z, G00, G11, G01):
     """Covariant membrane Green-Lagrange strain 1/2 (a_a . a_b - A_a . A_b) (Eq. 17)."""
     return (0.5 * (dot3(a1x, a1y, a1z, a1x, a1y, a1z) - G00),
@@ -56,7 +56,7 @@ def membrane_strain(a1x, a1y, a1z, a2x, a2y, a2z, G00, G11, G01):
             0.5 * (dot3(a1x, a1y, a1z, a2x, a2y, a2z) - G01))
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def bending_strain(a1x, a1y, a1z, a2x, a2y, a2z, d1x, d1y, d1z, d2x, d2y, d2z,
                    C00, C11, C01):
     """Covariant bending strain (change of curvature), linear part of E in zeta (Eq. 17)."""
@@ -66,7 +66,7 @@ def bending_strain(a1x, a1y, a1z, a2x, a2y, a2z, d1x, d1y, d1z, d2x, d2y, d2z,
             - C01)
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def shear_strain(a1x, a1y, a1z, a2x, a2y, a2z, dx, dy, dz, S0, S1):
     """Covariant transverse shear strain a_a . d - A_a . N (= 2 E_a3, Eq. 17)."""
     return (dot3(a1x, a1y, a1z, dx, dy, dz) - S0, dot3(a2x, a2y, a2z, dx, dy, dz) - S1)

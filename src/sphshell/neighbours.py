@@ -9,7 +9,10 @@ deterministic in parallel).
 The search bins the particles in cubic cells of edge 2 max(h) (cells sorted by a linear key,
 looked up by bisection, so that an empty region of a curved shell's bounding box costs
 nothing) and writes the lists directly into their final arrays in two passes (count, fill):
-no list of candidate pairs is ever held. Neighbour indices and reverse positions are int32
+no list of candidate pairs is ever held. Below COMPILED_SEARCH_FROM particles, SciPy's k-d
+tree gives the candidate pairs instead and the same test, written the same way, selects them:
+the same lists, without compiling the cell search on a first run (about 1.4 s of a cold start
+here, on the path of every small case). Neighbour indices and reverse positions are int32
 (a model has fewer than 2^31 pairs; ptr stays int64), which halves the largest arrays of the
 time loop.
 """
@@ -39,6 +42,9 @@ CHUNK_TARGET = 128
 # thread (2 threads: 1.65x faster at N = 250 on a quiet machine, but up to 10x slower when
 # another process holds the second core); the mesh reader keeps a file's node order below it
 PARALLEL_FROM = 4000
+# particles from which the lists and their reverse positions are found by the compiled cell
+# search (no candidate pairs held: the memory of large models); below, by a k-d tree and NumPy
+COMPILED_SEARCH_FROM = 2000
 
 
 @dataclass(frozen=True)
@@ -78,6 +84,8 @@ class NeighbourList:
 
     def with_reverse(self) -> "NeighbourList":
         """The same lists with ``rev`` (the reverse-pair positions) computed."""
+        if len(self.ptr) - 1 < COMPILED_SEARCH_FROM:
+            return NeighbourList(self.ptr, self.idx, _reverse_by_sorting(self.ptr, self.idx))
         rev = np.empty(len(self.idx), dtype=INDEX)
         _reverse(self.ptr, self.idx, rev)
         return NeighbourList(self.ptr, self.idx, rev)
@@ -118,6 +126,22 @@ def _cell_keys(X, lo, cell, dims):
 
 
 @njit(cache=True)
+def _lower_bound(sorted_keys, c):
+    """The first index i with sorted_keys[i] >= c (len if none): np.searchsorted's default,
+    by bisection; a loop of a few lines compiles in a fraction of a second, where numba's
+    np.searchsorted costs about one (a cold start compiles this search twice)."""
+    lo = 0
+    hi = len(sorted_keys)
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if sorted_keys[mid] < c:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@njit(cache=True)
 def _lists(X, h, support, key, order, skey, dims, ptr, idx, fill):
     """Count (fill=False, counts into ptr[1:]) or write (fill=True) the neighbour lists."""
     n = X.shape[0]
@@ -142,7 +166,7 @@ def _lists(X, h, support, key, order, skey, dims, ptr, idx, fill):
                     if kk < 0 or kk >= n2:
                         continue
                     c = (ii * n1 + jj) * n2 + kk
-                    s = np.searchsorted(skey, c)
+                    s = _lower_bound(skey, c)
                     while s < n and skey[s] == c:
                         b = order[s]
                         s += 1
@@ -209,6 +233,39 @@ def _reverse(ptr, idx, rev):
             rev[p] = lo
 
 
+def _reverse_by_sorting(ptr, idx):
+    """The reverse-pair positions of sorted symmetric lists, by one sort: ordered by (b, a),
+    the reverse pairs (b, a) are the pairs themselves in list order, so the k-th of them is
+    the reverse of pair k."""
+    owner = np.repeat(np.arange(len(ptr) - 1, dtype=np.int64), np.diff(ptr))
+    by_reverse = np.lexsort((owner, idx))
+    rev = np.empty(len(idx), dtype=INDEX)
+    rev[by_reverse] = np.arange(len(idx), dtype=INDEX)
+    return rev
+
+
+def _lists_by_kdtree(X, h):
+    """(ptr, idx) of the lists: candidates within the largest cut-off from SciPy's k-d tree,
+    kept by the cell search's test on the same numbers in the same order (r from the
+    coordinate differences, r < SUPPORT 0.5 (h_a + h_b)), so that both give the same lists."""
+    from scipy.spatial import cKDTree
+
+    n = len(X)
+    cut = SUPPORT * float(np.max(h)) * (1.0 + 1e-9)  # a hair above: no pair lost to rounding
+    pairs = cKDTree(X).query_pairs(cut, output_type="ndarray").astype(np.int64)
+    a, b = pairs[:, 0], pairs[:, 1]
+    d0 = X[b, 0] - X[a, 0]
+    d1 = X[b, 1] - X[a, 1]
+    d2 = X[b, 2] - X[a, 2]
+    keep = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2) < SUPPORT * 0.5 * (h[a] + h[b])
+    owner = np.concatenate((a[keep], b[keep]))
+    other = np.concatenate((b[keep], a[keep]))
+    order = np.lexsort((other, owner))  # by owner, then by neighbour: sorted lists
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    np.cumsum(np.bincount(owner, minlength=n), out=ptr[1:])
+    return ptr, other[order].astype(INDEX)
+
+
 def find_neighbours(positions: np.ndarray, h: np.ndarray, reverse: bool = True
                     ) -> NeighbourList:
     """All pairs within the kernel support 2 h_ab, in the reference configuration.
@@ -218,6 +275,15 @@ def find_neighbours(positions: np.ndarray, h: np.ndarray, reverse: bool = True
     gradient weights and their integration correction are formed)."""
     X = np.ascontiguousarray(positions, dtype=np.float64)
     h = np.ascontiguousarray(h, dtype=np.float64)
+    n = len(X)
+    if n < COMPILED_SEARCH_FROM:
+        nb = NeighbourList(*_lists_by_kdtree(X, h), np.zeros(0, dtype=INDEX))
+        return nb.with_reverse() if reverse else nb
+    return _cell_search(X, h, reverse)
+
+
+def _cell_search(X, h, reverse: bool) -> NeighbourList:
+    """find_neighbours by the compiled cell search (module doc)."""
     n = len(X)
     lo = X.min(axis=0)
     # edge a hair above the largest cut-off, so that rounding in the binning never separates
