@@ -143,3 +143,19 @@ def test_forces_are_the_derivative_of_the_energy(panel_model):
         w2 = internal_forces(mech, x, dd)
         e.append(np.sum(w2.energy) + np.sum(w2.e_hg))
     assert -(e[0] - e[1]) / (2 * eps) == pytest.approx(work, rel=1e-6)
+
+
+@pytest.mark.parametrize("angle", [0.0, 1e-9, 1e-3, 1.0, 3.0, np.pi - 1e-5, np.pi - 1e-7,
+                                   np.pi - 1e-8, np.pi])
+@pytest.mark.parametrize("axis", [(1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0),
+                                  (0.3, -0.5, 0.8), (-0.7, 0.7, 0.1)])
+def test_rotation_vector_inverts_rodrigues(angle, axis):
+    # every branch of the inverse, to about the rounding of R's entries: small angles, the
+    # general case, and near pi (axis from the symmetric part); at pi itself both signs are
+    # the same rotation
+    t = angle * np.array(axis) / np.linalg.norm(axis)
+    w = np.array(kernels.rotation_vector(kernels.rodrigues(*t)))
+    err = np.linalg.norm(w - t)
+    if angle == np.pi:
+        err = min(err, np.linalg.norm(w + t))
+    assert err < 1e-9

@@ -683,26 +683,34 @@ def _rotated(t0, t1, t2, b00, b01, b02, b10, b11, b12, b20, b21, b22):
 
 @njit(cache=True)
 def rotation_vector(R):
-    """Inverse of Rodrigues' formula: the rotation vector of a rotation matrix."""
+    """Inverse of Rodrigues' formula: the rotation vector of a rotation matrix.
+
+    The angle is atan2(sin, cos) with sin th = |skew part| / 2 and cos th = (tr R - 1) / 2,
+    accurate at every angle (acos of the trace alone loses half the digits near 0 and pi, and
+    th / sin th then amplifies that near pi). Within 1e-6 of pi the axis comes from the
+    symmetric part, its sign from the skew part."""
     c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
-    c = min(1.0, max(-1.0, c))
-    th = math.acos(c)
-    w0 = R[2, 1] - R[1, 2]
+    w0 = R[2, 1] - R[1, 2]  # 2 sin(th) times the axis
     w1 = R[0, 2] - R[2, 0]
     w2 = R[1, 0] - R[0, 1]
+    sn = 0.5 * math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    th = math.atan2(sn, c)
     if th < 1e-6:
-        f = 0.5 + th * th / 12.0
+        f = 0.5 + th * th / 12.0  # th / (2 sin th)
         return f * w0, f * w1, f * w2
-    if th > math.pi - 1e-6:  # near pi: axis from the symmetric part
-        # k: the largest diagonal entry (the first of equal ones); scalars only, no arrays (an
-        # argmax over an array costs a second of a cold start's compilation)
+    if th > math.pi - 1e-6:  # near pi: the axis a from column k of the symmetric part minus
+        # cos th, (1 - cos th) a a_k, with k the largest diagonal entry (the first of equal
+        # ones: the largest |a_k|); scalars only (an argmax over an array costs a second of a
+        # cold start's compilation)
         k = 0 if R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2] else (1 if R[1, 1] >= R[2, 2] else 2)
-        a0 = 0.5 * (R[0, 0] + 1.0) if k == 0 else 0.5 * (R[0, k] + R[k, 0])
-        a1 = 0.5 * (R[1, 1] + 1.0) if k == 1 else 0.5 * (R[1, k] + R[k, 1])
-        a2 = 0.5 * (R[2, 2] + 1.0) if k == 2 else 0.5 * (R[2, k] + R[k, 2])
+        a0 = R[0, 0] - c if k == 0 else 0.5 * (R[0, k] + R[k, 0])
+        a1 = R[1, 1] - c if k == 1 else 0.5 * (R[1, k] + R[k, 1])
+        a2 = R[2, 2] - c if k == 2 else 0.5 * (R[2, k] + R[k, 2])
         f = th / math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        if a0 * w0 + a1 * w1 + a2 * w2 < 0.0:  # the sign that the skew part still shows
+            f = -f
         return f * a0, f * a1, f * a2
-    f = th / (2.0 * math.sin(th))
+    f = th / (2.0 * sn)
     return f * w0, f * w1, f * w2
 
 
