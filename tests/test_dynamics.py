@@ -237,3 +237,23 @@ def test_time_loop_keeps_no_output_arrays_and_forms_them_on_demand(panel_model):
     # E = 1/2 (a.a - A.A) is a difference of O(1) metric entries: its roundoff is an absolute
     # few 1e-16, whatever the strain (the kernel may also fuse its multiply-adds)
     assert np.allclose(eps, full.strains[:, :3], rtol=1e-10, atol=1e-14)
+
+
+def test_prescribed_rotation_is_met_exactly_at_every_step(steel):
+    # the constraint step turns a prescribed particle by the rotation vector of R_target R^T
+    # (kernels.rotation_vector_of_entries) so that the configuration update lands on the
+    # target: a strip whose end is turned by 1.2 rad about a skew axis, clamped at the other
+    from sphshell.boundary import PrescribedRotation, ramp
+    g = rectangular_plate(40.0, 8.0, 11, 3)
+    model = model_from_geometry(g, 2.0, steel)
+    vec = 1.2 * np.array([0.3, 0.9, 0.2]) / np.linalg.norm([0.3, 0.9, 0.2])
+    end = g.sets["x1"]
+    sol = ExplicitSolver(model, [Support(g.sets["x0"], ("clamped",)),
+                                 PrescribedRotation(end, tuple(vec), ramp(2e-4))],
+                         ExplicitSettings(duration=2e-4, normal_filter=0.0))
+    for _ in range(3):
+        sol.step(sol.nsteps // 3)
+        s = min(sol.state.t / 2e-4, 1.0)
+        target = kernels.rodrigues(*(s * vec))
+        assert np.abs(sol.state.R[end] - target).max() < 1e-12
+        assert np.abs(sol.state.d[end] - target @ model.normals[end[0]]).max() < 1e-12

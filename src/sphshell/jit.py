@@ -102,7 +102,7 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
                        b.rot_axes, b.rot_naxes, b.rot_material, b.pr_p, b.pr_vec, b.pr_amp,
                        b.amp_kind, b.amp_ptr, b.amp_t, b.amp_v, ws.v_new, ws.omega_new,
                        ws.reaction_force, ws.reaction_moment, ws.reaction_rows,
-                       np.empty((4, 3)), np.empty((3, 3)))
+                       np.empty((4, 3)))
     (kernels._energy_parallel, kernels._energy_serial)[k](
         damping, mech.mass, mech.inertia, ws.reaction_force, ws.reaction_moment,
         ws.reaction_rows, ws.f_visc, st.v, ws.v_new, st.omega, ws.omega_new)

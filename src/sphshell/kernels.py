@@ -683,16 +683,25 @@ def _rotated(t0, t1, t2, b00, b01, b02, b10, b11, b12, b20, b21, b22):
 
 @njit(cache=True)
 def rotation_vector(R):
-    """Inverse of Rodrigues' formula: the rotation vector of a rotation matrix.
+    """Inverse of Rodrigues' formula: the rotation vector of a rotation matrix
+    (:func:`rotation_vector_of_entries`)."""
+    return rotation_vector_of_entries(R[0, 0], R[0, 1], R[0, 2], R[1, 0], R[1, 1], R[1, 2],
+                                      R[2, 0], R[2, 1], R[2, 2])
+
+
+@njit(cache=True)
+def rotation_vector_of_entries(r00, r01, r02, r10, r11, r12, r20, r21, r22):
+    """Inverse of Rodrigues' formula: the rotation vector of the rotation matrix of entries
+    r00, r01, ..., r22 (row by row).
 
     The angle is atan2(sin, cos) with sin th = |skew part| / 2 and cos th = (tr R - 1) / 2,
     accurate at every angle (acos of the trace alone loses half the digits near 0 and pi, and
     th / sin th then amplifies that near pi). Within 1e-6 of pi the axis comes from the
     symmetric part, its sign from the skew part."""
-    c = 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0)
-    w0 = R[2, 1] - R[1, 2]  # 2 sin(th) times the axis
-    w1 = R[0, 2] - R[2, 0]
-    w2 = R[1, 0] - R[0, 1]
+    c = 0.5 * (r00 + r11 + r22 - 1.0)
+    w0 = r21 - r12  # 2 sin(th) times the axis
+    w1 = r02 - r20
+    w2 = r10 - r01
     sn = 0.5 * math.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     th = math.atan2(sn, c)
     if th < 1e-6:
@@ -702,10 +711,10 @@ def rotation_vector(R):
         # cos th, (1 - cos th) a a_k, with k the largest diagonal entry (the first of equal
         # ones: the largest |a_k|); scalars only (an argmax over an array costs a second of a
         # cold start's compilation)
-        k = 0 if R[0, 0] >= R[1, 1] and R[0, 0] >= R[2, 2] else (1 if R[1, 1] >= R[2, 2] else 2)
-        a0 = R[0, 0] - c if k == 0 else 0.5 * (R[0, k] + R[k, 0])
-        a1 = R[1, 1] - c if k == 1 else 0.5 * (R[1, k] + R[k, 1])
-        a2 = R[2, 2] - c if k == 2 else 0.5 * (R[2, k] + R[k, 2])
+        k = 0 if r00 >= r11 and r00 >= r22 else (1 if r11 >= r22 else 2)
+        a0 = r00 - c if k == 0 else 0.5 * (r01 + r10 if k == 1 else r02 + r20)
+        a1 = r11 - c if k == 1 else 0.5 * (r01 + r10 if k == 0 else r12 + r21)
+        a2 = r22 - c if k == 2 else 0.5 * (r02 + r20 if k == 0 else r12 + r21)
         f = th / math.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
         if a0 * w0 + a1 * w1 + a2 * w2 < 0.0:  # the sign that the skew part still shows
             f = -f
@@ -1008,8 +1017,8 @@ _normal_filter = _variants(
 @njit(cache=True)
 def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
-               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row, basis, Rrel):
-    """_apply_constraints with caller-provided scratch arrays basis (4, 3) and Rrel (3, 3)."""
+               amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row, basis):
+    """_apply_constraints with a caller-provided scratch array basis (4, 3)."""
     n = x.shape[0]
     for a in range(n):
         ra = reac_row[a]  # the particle's row of reac_f, reac_m (-1: unconstrained)
@@ -1064,11 +1073,9 @@ def _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt
     for j in range(len(pr_p)):  # prescribed rotations (total rotation vector, global axes)
         a = pr_p[j]
         s = amplitude(amp_kind, amp_ptr, amp_t, amp_v, pr_amp[j], t_next)
-        (Rrel[0, 0], Rrel[0, 1], Rrel[0, 2], Rrel[1, 0], Rrel[1, 1], Rrel[1, 2], Rrel[2, 0],
-         Rrel[2, 1], Rrel[2, 2]) = _rotated(  # Rt R_a^T
+        ph0, ph1, ph2 = rotation_vector_of_entries(*_rotated(  # of Rt R_a^T
             s * pr_vec[j, 0], s * pr_vec[j, 1], s * pr_vec[j, 2], R[a, 0, 0], R[a, 1, 0],
-            R[a, 2, 0], R[a, 0, 1], R[a, 1, 1], R[a, 2, 1], R[a, 0, 2], R[a, 1, 2], R[a, 2, 2])
-        ph0, ph1, ph2 = rotation_vector(Rrel)
+            R[a, 2, 0], R[a, 0, 1], R[a, 1, 1], R[a, 2, 1], R[a, 0, 2], R[a, 1, 2], R[a, 2, 2]))
         for k, ph in enumerate((ph0, ph1, ph2)):
             reac_m[reac_row[a], k] = inertia[a] * (ph / dt - omega_new[a, k]) / dt
             omega_new[a, k] = ph / dt
@@ -1084,7 +1091,7 @@ def _apply_constraints(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, 
     _constrain(t_next, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp, amp_kind,
                amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row,
-               np.empty((4, 3)), np.empty((3, 3)))
+               np.empty((4, 3)))
 
 
 def _energy_loop(damping, mass, inertia, reac_f, reac_m, reac_row, f_visc, v, v_new, omega,
@@ -1140,7 +1147,6 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_
     for a in range(n):                 # error formatting (seconds of a cold start)
         rot_free[a] = rot_mode[a] == 0
     basis = np.empty((4, 3))  # scratch of the constraint step
-    Rrel = np.empty((3, 3))
     load_scale = np.empty(len(ld_p))  # amplitude of each load at t (no (n, 3) load array)
     for _ in range(nsteps):
         _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v,
@@ -1153,7 +1159,7 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_
         _constrain(t + dt, dt, X, x, R, d, mass, inertia, trans_mode, pt_p, pt_c, pt_val, pt_amp,
                    rot_mode, rot_p, rot_axes, rot_naxes, rot_material, pr_p, pr_vec, pr_amp,
                    amp_kind, amp_ptr, amp_t, amp_v, v_new, omega_new, reac_f, reac_m, reac_row,
-                   basis, Rrel)
+                   basis)
         w_loads = 0.0
         for j in range(len(ld_p)):  # work of the loads (before v is overwritten)
             a = ld_p[j]
