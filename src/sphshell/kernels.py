@@ -1190,7 +1190,10 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_
             # filtered directors go to v_new, free once copied to v (no array of their own)
             _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, v_new,
                            tau, work)
-            acc[3] += np.sum(work)
+            dissipated = 0.0  # a loop: the sum np.sum forms in numba, without compiling it
+            for a in range(n):
+                dissipated += work[a]
+            acc[3] += dissipated
         t += dt
         internal_forces(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                         shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
