@@ -1,9 +1,9 @@
 """Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
 process compiles the force pass and then the time-step estimate's products and the field
-output's resultants, this one its share of the force pass (the last phase's gathers) and the
-parts of the step loop, and the step loop then loads the force pass from the cache; every
-kernel ends with one compiled signature (the warm-up calls use the step loop's argument types),
-and a warm cache starts nothing."""
+output's resultants, this one its share of the force pass (the last phase's gathers), the
+parts of the step loop and the step loop itself (which takes the force pass as a first-class
+function, so that it compiles without it); every kernel ends with one compiled signature (the
+warm-up calls use the step loop's argument types), and a warm cache starts nothing."""
 
 import json
 import os
@@ -77,8 +77,8 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert "_strains_range" not in cold["compiled"]
     assert "_advance_py_serial" in cold["compiled"]
     assert "_constrain" in cold["compiled"]
-    # and the time-step estimate's products and the field output's resultants, which the step
-    # loop does not call (loaded here from the cache with one signature each: the same types)
+    # and the time-step estimate's products (loaded here from the cache with one signature
+    # each: the same types); the step loop compiled here without the force pass
     assert "perturbed_configuration" not in cold["compiled"]
     assert "add_generalized_forces" not in cold["compiled"]
     assert "_strains_and_resultants_py_serial" not in cold["compiled"]

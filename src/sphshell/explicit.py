@@ -317,6 +317,23 @@ def resultants_of(model: Model, x, d) -> np.ndarray:
     return res
 
 
+def step_arguments(mech: Mechanics, boundary, state: State, ws: Workspace,
+                   settings: ExplicitSettings, dt: float, nsteps: int) -> tuple:
+    """The arguments of :func:`sphshell.kernels.advance`: ``nsteps`` steps of ``dt`` from the
+    state, with the boundary conditions (:func:`sphshell.boundary.compile_boundary`) and the
+    workspace that receives the forces (also what sphshell.jit compiles)."""
+    s, m, st = settings, mech.model, state
+    nb, mat = m.neighbours, m.material
+    return (
+        int(nsteps), float(dt), st.t, m.positions, m.normals, nb.ptr, nb.idx, nb.rev,
+        nb.chunks, m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref,
+        m.curvature_ref, m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas,
+        m.thickness, mech.mass, mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density,
+        mech.hourglass, mech.hourglass_mode, mech.viscosity, mech.sound_speed,
+        float(s.normal_filter), float(s.damping), bool(s.dynamic_relaxation), st.x, st.v, st.R,
+        st.d, st.omega, *boundary.as_tuple(), *ws.as_tuple())
+
+
 def solver_threads(settings: ExplicitSettings, n: int) -> int:
     """The numba threads an explicit run of n particles uses: the setting, else the default."""
     return settings.threads or default_threads(n)
@@ -769,20 +786,14 @@ class ExplicitSolver:
         release_freed_memory()
 
     def step(self, nsteps: int):
-        s, ws, m, mech, st = self.settings, self.ws, self.model, self.mech, self.state
         numba.set_num_threads(self.threads)
-        nb, mat = m.neighbours, m.material
-        st.t = kernels.advance(
-            int(nsteps), self.dt, st.t, m.positions, m.normals, nb.ptr, nb.idx, nb.rev,
-            nb.chunks, m.grad_weights, m.grad_weight_sums, m.to_local, m.metric_ref,
-            m.curvature_ref,
-            m.shear_ref, m.basis_ref_inverse, m.pair_kernel, m.h, m.areas, m.thickness, mech.mass,
-            mech.inertia, mat.E, mat.nu, mat.shear_factor, mech.density, mech.hourglass,
-            mech.hourglass_mode, mech.viscosity, mech.sound_speed, float(s.normal_filter),
-            float(s.damping),
-            bool(s.dynamic_relaxation), st.x, st.v, st.R, st.d, st.omega,
-            *self.boundary.as_tuple(), *ws.as_tuple())
+        self.state.t = kernels.advance(*self.step_arguments(nsteps))
         self.step_count += int(nsteps)
+
+    def step_arguments(self, nsteps: int) -> tuple:
+        """The arguments of :func:`sphshell.kernels.advance` for ``nsteps`` steps."""
+        return step_arguments(self.mech, self.boundary, self.state, self.ws, self.settings,
+                              self.dt, nsteps)
 
     @property
     def energies(self) -> Energies:

@@ -3,27 +3,26 @@
 Numba compiles a function on its first call and keeps the machine code in an on-disk cache
 (``cache=True``), so only the first run after an install or an upgrade compiles. That run
 compiles the internal-force pass (about 7 s here) and the step loop with its parts (about
-8 s) one after the other: numba holds a global lock while it compiles, so threads cannot share
-the work. :func:`precompile_explicit` splits it between two processes when the cache is cold:
+8 s): numba holds a global lock while it compiles, so threads cannot share the work.
+:func:`precompile_explicit` splits it between two processes when the cache is cold:
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or
-   parallel, :mod:`sphshell.kernels`) on a tiny model, writes it to the cache and says so on
-   its standard output, then compiles the time-step estimate's products and the field
-   output's resultants (what the solver's set-up and its output call, but not the step loop);
-   the CLI starts it as soon as the case file is read, :func:`start_early`, so that the
-   model's set-up runs beside it;
+   parallel, :mod:`sphshell.kernels`) on a tiny model and writes it to the cache, then the
+   time-step estimate's products (which the solver's set-up calls) and the field output's
+   resultants; the CLI starts it as soon as the case file is read, :func:`start_early`, so
+   that the model's set-up runs beside it;
 2. meanwhile this process compiles its share of the force pass first (the last phase's
    gathers, :func:`compile_force_share`, which the helper finds in the cache when it gets
    there), then the parts of the step loop (velocity update, constraints, energy pass,
    configuration update, normal filter) by calling them on the same tiny model with the
-   argument types the step loop passes;
-3. once the force pass is in the cache, the step loop itself is compiled here (its force pass
-   is loaded from the cache instead of being compiled a second time) while the helper
-   finishes; then this process waits for the helper.
+   argument types the step loop passes, then the step loop itself, which takes the force pass
+   as a first-class function and so is compiled without it (:func:`sphshell.kernels.
+   advance_entry`: no wait for the helper), and the field output's rotation vectors; then it
+   waits for the helper.
 
 The results do not depend on any of this (the same functions are compiled, only where and
-when). If the helper fails or is slow, this process compiles what is missing itself. With a
-warm cache (the usual case) nothing is started.
+when). If the helper fails or is slow, this process compiles what is missing itself (the run
+compiles it on first use). With a warm cache (the usual case) nothing is started.
 """
 
 from __future__ import annotations
@@ -31,7 +30,6 @@ from __future__ import annotations
 import inspect
 import math
 import os
-import select
 import subprocess
 import sys
 from pathlib import Path
@@ -41,14 +39,13 @@ import numpy as np
 
 from . import kernels
 from .boundary import Force, PrescribedDisplacement, Support, compile_boundary, ramp
-from .explicit import (ExplicitSettings, ExplicitSolver, Mechanics, State, Workspace,
-                       force_call_arguments, resultants_of)
+from .explicit import (ExplicitSettings, Mechanics, State, Workspace, force_call_arguments,
+                       resultants_of, step_arguments)
 from .geometry import rectangular_plate
 from .material import ElasticMaterial
 from .model import model_from_geometry
 
 HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
-FORCES_READY = "forces"  # the helper's line once the force pass is in the cache
 
 
 def cache_is_cold(dispatcher) -> bool:
@@ -145,18 +142,6 @@ def _start_helper(threads: int) -> subprocess.Popen:
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
 
 
-def _wait_for_forces(proc: subprocess.Popen) -> None:
-    """Wait until the helper has written the force pass to the cache (it says so on its
-    standard output), has exited, or HELPER_TIMEOUT_S have passed."""
-    try:
-        ready, _, _ = select.select([proc.stdout], [], [], HELPER_TIMEOUT_S)
-    except (OSError, ValueError):  # no select on pipes (Windows): wait for the helper's end
-        _wait(proc)
-        return
-    if ready:
-        proc.stdout.readline()  # FORCES_READY, or "" if the helper has ended
-
-
 def _wait(proc: subprocess.Popen) -> None:
     try:
         proc.communicate(timeout=HELPER_TIMEOUT_S)
@@ -227,13 +212,11 @@ def precompile_explicit(threads: int) -> bool:
     ws = Workspace.allocate(model.n, outputs=False)
     compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws), threads)
     compile_step_parts(mech, boundary, state, ws, threads)
-    if proc is not None:
-        _wait_for_forces(proc)
-    # the step loop: its force pass now comes from the cache (or is compiled here), while the
-    # helper compiles the field output's resultants
-    solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1.0, threads=threads),
-                            global_estimate=False)
-    solver.step(1)
+    # the step loop, which takes the force pass as a first-class function: compiled without
+    # it, so with no wait for the helper's force pass (kernels.advance_entry)
+    settings = ExplicitSettings(duration=1.0, threads=threads)
+    kernels.advance_entry(step_arguments(mech, boundary, state, ws, settings, 1e-6, 1), threads)
+    kernels.rotation_vector(state.R[0])  # the field output's rotations (results.py)
     if proc is not None:
         _wait(proc)
     return True
@@ -244,11 +227,9 @@ def _helper_main(argv) -> int:
     model, _ = _tiny_problem()
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     st = State.reference(model)
-    compile_forces(force_call_arguments(mech, st.x, st.v, st.d,
-                                        Workspace.allocate(model.n, outputs=False)), threads)
-    print(FORCES_READY, flush=True)  # the step loop can now be compiled (precompile_explicit)
     ws = Workspace.allocate(model.n, outputs=False)
-    compile_estimate_products(mech, ws)  # the solver's set-up's, after the step loop's compile
+    compile_forces(force_call_arguments(mech, st.x, st.v, st.d, ws), threads)
+    compile_estimate_products(mech, ws)  # the solver's set-up's
     resultants_of(model, st.x, st.d)  # the field output's, on compile_forces' thread count
     return 0
 

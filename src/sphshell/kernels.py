@@ -77,6 +77,7 @@ v_new load by load (no (n, 3) load array); grad_d, the strains and the resultant
 only when the caller passes arrays with rows.
 """
 
+import inspect
 import math
 import types
 
@@ -1126,7 +1127,7 @@ _energy_parallel, _energy_serial = _twins(_energy_loop)
 _energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _variants
 
 
-def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
                 shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
                 hg_normal, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
@@ -1195,18 +1196,49 @@ def _advance_py(nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_
                 dissipated += work[a]
             acc[3] += dissipated
         t += dt
-        internal_forces(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
-                        shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
-                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
-                        energy, f_visc, e_hg, f_cons, tau)
+        forces(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+               shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
+               mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
+               f_cons, tau)
     return t
 
 
-_advance = _variants(_advance_py, internal_forces=_internal_forces,
-                     _integrate_velocities=_integrate_velocities,
+_advance = _variants(_advance_py, _integrate_velocities=_integrate_velocities,
                      _update_configuration=_update_configuration, _normal_filter=_normal_filter,
                      _energy_pass=(_energy_parallel, _energy_serial))
-advance = _by_threads(_advance, "advance", _advance_py.__doc__)
+_FORCE_PARAMETERS = tuple(inspect.signature(_internal_forces_py).parameters)
+_STEP_PARAMETERS = tuple(inspect.signature(_advance_py).parameters)[1:]  # all but forces
+_step_loops = {}  # (variant, argument types) -> compiled step loop (advance_entry)
+
+
+def advance_entry(args, threads=None):
+    """The compiled step loop for the arguments ``args`` of :func:`advance` on ``threads``
+    (default: numba's current count), compiled or loaded from the cache if needed, not run.
+
+    The loop receives the internal-force pass of the same variant as a first-class function
+    (its address), of the signature that the argument types give it: the step loop is then
+    compiled without the force pass (it does not link it in), so the two can be compiled at the
+    same time by two processes (:mod:`sphshell.jit`), and the force pass is compiled once, by
+    itself."""
+    k = 1 if (numba.get_num_threads() if threads is None else threads) == 1 else 0
+    arg_types = tuple(numba.typeof(a) for a in args)
+    loop = _step_loops.get((k, arg_types))
+    if loop is None:
+        by_name = dict(zip(_STEP_PARAMETERS, arg_types))
+        forces = numba.types.void(*(by_name[name] for name in _FORCE_PARAMETERS))
+        loop = _advance[k].compile((numba.types.FunctionType(forces),) + arg_types)
+        _step_loops[(k, arg_types)] = loop
+    return loop, _internal_forces[k]
+
+
+def advance(*args):
+    """Advance the state by nsteps explicit steps (:func:`_advance_py`, whose arguments
+    after the force pass ``args`` are), on numba's current thread count."""
+    loop, forces = advance_entry(args)
+    return loop(forces, *args)
+
+
+advance.__doc__ += "\n" + _advance_py.__doc__
 
 
 # --------------------------------------------------------------------------------------------
