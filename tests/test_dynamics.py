@@ -239,10 +239,12 @@ def test_time_loop_keeps_no_output_arrays_and_forms_them_on_demand(panel_model):
     assert np.allclose(eps, full.strains[:, :3], rtol=1e-10, atol=1e-14)
 
 
-def test_prescribed_rotation_is_met_exactly_at_every_step(steel):
+@pytest.mark.parametrize("normal_filter", [0.0, 0.01])
+def test_prescribed_rotation_is_met_exactly_at_every_step(steel, normal_filter):
     # the constraint step turns a prescribed particle by the rotation vector of R_target R^T
     # (kernels.rotation_vector_of_entries) so that the configuration update lands on the
-    # target: a strip whose end is turned by 1.2 rad about a skew axis, clamped at the other
+    # target (and the normal filter leaves it there): a strip whose end is turned by 1.2 rad
+    # about a skew axis, clamped at the other
     from sphshell.boundary import PrescribedRotation, ramp
     g = rectangular_plate(40.0, 8.0, 11, 3)
     model = model_from_geometry(g, 2.0, steel)
@@ -250,10 +252,16 @@ def test_prescribed_rotation_is_met_exactly_at_every_step(steel):
     end = g.sets["x1"]
     sol = ExplicitSolver(model, [Support(g.sets["x0"], ("clamped",)),
                                  PrescribedRotation(end, tuple(vec), ramp(2e-4))],
-                         ExplicitSettings(duration=2e-4, normal_filter=0.0))
-    for _ in range(3):
-        sol.step(sol.nsteps // 3)
-        s = min(sol.state.t / 2e-4, 1.0)
-        target = kernels.rodrigues(*(s * vec))
+                         ExplicitSettings(duration=2e-4, normal_filter=normal_filter))
+
+    def check():
+        target = kernels.rodrigues(*(min(sol.state.t / 2e-4, 1.0) * vec))
         assert np.abs(sol.state.R[end] - target).max() < 1e-12
         assert np.abs(sol.state.d[end] - target @ model.normals[end[0]]).max() < 1e-12
+
+    for _ in range(3):
+        for _ in range(20):  # single steps, then the rest of a third of the run in one call
+            sol.step(1)
+            check()
+        sol.step(sol.nsteps // 3 - 20)
+        check()

@@ -37,18 +37,15 @@ CHILD = textwrap.dedent("""
     solver = ExplicitSolver(model, conditions, ExplicitSettings(duration=1e-3, threads=threads))
     solver.step(2)
     solver.resultants()
-    parts = [kernels._advance[k], kernels._internal_forces[k], kernels._constrain,
+    loops = [loop for loop, _ in kernels._step_loops.values()]  # the step loop (advance_entry)
+    parts = [*loops, kernels._internal_forces[k], kernels._constrain,
              kernels._integrate_velocities[k], kernels._update_configuration[k],
              kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k],
              kernels.perturbed_configuration, kernels.add_generalized_forces,
              kernels._strains_and_resultants[k]]
-    shared = [(kernels._band_gathers_parallel, kernels._band_gathers_serial)[k],
-              kernels._gather_range]  # compiled here, used by the helper's force pass
     print(json.dumps({"cold_before": cold_before, "did": did,
-                      "cache_entries": {d.py_func.__name__: len(d._cache._cache_file._load_index())
-                                        for d in shared},
                       "cold_after": jit.explicit_kernels_cold(threads),
-                      "compiled": compiled,
+                      "compiled": compiled, "step_loops": len(loops),
                       "signatures": {d.py_func.__name__: len(d.signatures) for d in parts}}))
 """)
 
@@ -84,18 +81,49 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert "_strains_and_resultants_py_serial" not in cold["compiled"]
 
 
-def test_cold_cache_shares_the_force_pass(cold_then_warm):
-    cold, _ = cold_then_warm
-    # this process compiled the last phase's gathers; the helper's force pass found them in the
-    # cache: one cached signature each (a second would mean other argument types there)
-    assert "_band_gathers_loop_serial" in cold["compiled"]
-    assert "_gather_range" in cold["compiled"]
-    assert cold["cache_entries"] == {"_band_gathers_loop_serial": 1, "_gather_range": 1}
+SHARE_THEN_HELPER = textwrap.dedent("""
+    import json, sys
+    from numba.core import event
+    compiled = []
+    class Listener(event.Listener):
+        def on_start(self, ev):
+            pass
+        def on_end(self, ev):
+            compiled.append(ev.data["dispatcher"].py_func.__name__)
+    event.register("numba:compile", Listener())
+    from sphshell import jit
+    from sphshell.explicit import Mechanics, State, Workspace, force_call_arguments
+    if sys.argv[1] == "share":  # this process's share of the force pass, as precompile_explicit
+        model, _ = jit._tiny_problem()
+        mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
+        st = State.reference(model)
+        ws = Workspace.allocate(model.n, outputs=False)
+        jit.compile_force_share(force_call_arguments(mech, st.x, st.v, st.d, ws), 1)
+    else:  # then the helper's work, in another process on the same cache
+        jit._helper_main(["1"])
+    print(json.dumps(compiled))
+""")
 
+
+def test_helper_loads_this_process_share_of_the_force_pass(tmp_path):
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"))
+    runs = {}
+    for step in ("share", "helper"):
+        out = subprocess.run([sys.executable, "-c", SHARE_THEN_HELPER, step], capture_output=True,
+                             text=True, env=env, timeout=600)
+        assert out.returncode == 0, out.stderr
+        runs[step] = json.loads(out.stdout.strip().splitlines()[-1])
+    assert {"_band_gathers_loop_serial", "_gather_range"} <= set(runs["share"])
+    # the helper compiled the rest of the force pass and found the share in the cache (with
+    # other argument types it would have compiled it again)
+    assert "_internal_forces_py_serial" in runs["helper"]
+    assert "_band_gathers_loop_serial" not in runs["helper"]
+    assert "_gather_range" not in runs["helper"]
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):
     cold, _ = cold_then_warm
     # one signature each: the step loop reused what the warm-up calls compiled
+    assert cold["step_loops"] == 1
     assert set(cold["signatures"].values()) == {1}, cold["signatures"]
 
 

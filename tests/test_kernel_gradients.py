@@ -85,15 +85,17 @@ def _search_cases():
     return out
 
 
-@pytest.mark.parametrize("case", range(14))
+@pytest.mark.parametrize("case", range(len(_search_cases())))
 def test_kdtree_search_gives_the_cell_search_lists(case):
     from sphshell import neighbours as nbs
     X, h = _search_cases()[case]
     assert len(X) < nbs.COMPILED_SEARCH_FROM  # find_neighbours takes the k-d tree here
     small = nbs.find_neighbours(X, h)
-    cells = nbs._cell_search(np.ascontiguousarray(X, dtype=float), h, True)
+    cells = nbs._cell_search(np.ascontiguousarray(X, dtype=float), h, False)
+    rev = np.empty(len(cells.idx), dtype=nbs.INDEX)  # by the compiled bisection (large models)
+    nbs._reverse(cells.ptr, cells.idx, rev)
     assert len(cells.idx) > 4 * len(X)
-    for a, b in ((small.ptr, cells.ptr), (small.idx, cells.idx), (small.rev, cells.rev)):
+    for a, b in ((small.ptr, cells.ptr), (small.idx, cells.idx), (small.rev, rev)):
         assert a.dtype == b.dtype and np.array_equal(a, b)
 
 

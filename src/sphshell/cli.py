@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import sys
+import threading
 from pathlib import Path
 
 from . import __version__
@@ -134,11 +135,15 @@ def main(argv=None) -> int:
 
 
 def console_main() -> None:
-    """The ``sphshell`` command: :func:`main`, then, once it has returned (every result file
-    closed, the streams flushed), the process ends without the interpreter's teardown of the
-    compiled kernels' modules, which costs about 0.4 s after a run. An exception leaves the
-    usual way (traceback, teardown)."""
+    """The ``sphshell`` command: :func:`main`, then, once it has returned, what the interpreter's
+    exit does that matters (wait for the threads that are not daemons, such as a field file
+    still being written; flush the logs and the streams), and the process ends without the
+    interpreter's teardown of the compiled kernels' modules, which costs about 0.4 s after a
+    run. An exception leaves the usual way (traceback, teardown)."""
     code = main()
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
     logging.shutdown()
     sys.stdout.flush()
     sys.stderr.flush()

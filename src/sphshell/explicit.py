@@ -781,13 +781,23 @@ class ExplicitSolver:
         self.step_changes: list[dict] = []  # steps shortened by the re-checks
         self.state = State.reference(model)
         self.step_count = 0
+        self._step_loop = None  # (threads, loop, forces) of kernels.advance_entry
         internal_forces(self.mech, self.state.x, self.state.d, self.state.v, self.ws,
                         threads=self.threads)
         release_freed_memory()
 
     def step(self, nsteps: int):
         numba.set_num_threads(self.threads)
-        self.state.t = kernels.advance(*self.step_arguments(nsteps))
+        args = self.step_arguments(nsteps)
+        loop = self._step_loop
+        if loop is None or loop[0] != self.threads:  # the compiled loop of this thread count
+            loop = self._step_loop = (self.threads, *kernels.advance_entry(args, self.threads))
+        try:
+            t = loop[1](loop[2], *args)
+        except TypeError:  # an array of another type than the loop's (replaced by a caller)
+            loop = self._step_loop = (self.threads, *kernels.advance_entry(args, self.threads))
+            t = loop[1](loop[2], *args)
+        self.state.t = t
         self.step_count += int(nsteps)
 
     def step_arguments(self, nsteps: int) -> tuple:

@@ -21,8 +21,9 @@ compiles the internal-force pass (about 7 s here) and the step loop with its par
    waits for the helper.
 
 The results do not depend on any of this (the same functions are compiled, only where and
-when). If the helper fails or is slow, this process compiles what is missing itself (the run
-compiles it on first use). With a warm cache (the usual case) nothing is started.
+when). If the helper fails, the run compiles what is missing itself on first use; if it is
+slow, this process waits for it (at most HELPER_TIMEOUT_S). With a warm cache (the usual
+case) nothing is started.
 """
 
 from __future__ import annotations
@@ -215,7 +216,8 @@ def precompile_explicit(threads: int) -> bool:
     # the step loop, which takes the force pass as a first-class function: compiled without
     # it, so with no wait for the helper's force pass (kernels.advance_entry)
     settings = ExplicitSettings(duration=1.0, threads=threads)
-    kernels.advance_entry(step_arguments(mech, boundary, state, ws, settings, 1e-6, 1), threads)
+    kernels.advance_entry(step_arguments(mech, boundary, state, ws, settings, 1e-6, 1), threads,
+                          load_forces=False)
     kernels.rotation_vector(state.R[0])  # the field output's rotations (results.py)
     if proc is not None:
         _wait(proc)

@@ -1127,8 +1127,8 @@ _energy_parallel, _energy_serial = _twins(_energy_loop)
 _energy_pass = _energy_serial  # the loop advance calls; rebound per chain by _variants
 
 
-def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
-                shear_ref,
+def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref,
+                curv_ref, shear_ref,
                 basis_inv, wk, h, area, thick, mass, inertia, E, nu, kshear, rho, c_hg,
                 hg_normal, mu_visc, c_sound, alpha_filter, damping, kinetic_damping,
                 x, v, R, d, omega,
@@ -1138,6 +1138,8 @@ def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K,
                 grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg, f_cons, tau,
                 v_new, omega_new, work, reac_f, reac_m, reac_row, acc):
     """Advance the state by nsteps explicit central-difference steps; returns the new time.
+    ``forces`` is the internal-force pass (:func:`internal_forces`'s variant of the same
+    thread count) as a first-class function (:func:`advance_entry`).
 
     On entry the force arrays hold the forces of the current state; on exit, those of the
     new state. acc accumulates [external work (loads and supports), viscous dissipation,
@@ -1208,37 +1210,47 @@ _advance = _variants(_advance_py, _integrate_velocities=_integrate_velocities,
                      _energy_pass=(_energy_parallel, _energy_serial))
 _FORCE_PARAMETERS = tuple(inspect.signature(_internal_forces_py).parameters)
 _STEP_PARAMETERS = tuple(inspect.signature(_advance_py).parameters)[1:]  # all but forces
-_step_loops = {}  # (variant, argument types) -> compiled step loop (advance_entry)
+_step_loops = {}  # (variant, argument types) -> (step loop, force pass argument types)
 
 
-def advance_entry(args, threads=None):
-    """The compiled step loop for the arguments ``args`` of :func:`advance` on ``threads``
-    (default: numba's current count), compiled or loaded from the cache if needed, not run.
+def advance_entry(args, threads=None, load_forces=True):
+    """(loop, forces): the compiled step loop for the arguments ``args`` of :func:`advance` on
+    ``threads`` (default: numba's current count), compiled or loaded from the cache if needed
+    but not run, and the internal-force pass to call it with, ``loop(forces, *args)``.
 
-    The loop receives the internal-force pass of the same variant as a first-class function
-    (its address), of the signature that the argument types give it: the step loop is then
-    compiled without the force pass (it does not link it in), so the two can be compiled at the
-    same time by two processes (:mod:`sphshell.jit`), and the force pass is compiled once, by
-    itself."""
+    The loop receives the force pass of the same variant as a first-class function (its
+    address), of the signature that the argument types give it: it is compiled without the
+    force pass (it does not link it in), so that two processes can compile the two at the
+    same time (:mod:`sphshell.jit`), and the force pass is compiled once, by itself. The loop
+    has that one signature and cannot compile another: numba's dispatch checks the argument
+    types of every call (a mismatch is a TypeError, never a wrong reading of an array). With
+    ``load_forces`` the force pass is compiled or loaded first under the key of an ordinary
+    call (a tuple of types; passing it as a first-class function would otherwise compile it
+    a second time under another key); the precompilation leaves that to its helper."""
+    if len(args) != len(_STEP_PARAMETERS):
+        raise TypeError(f"advance takes {len(_STEP_PARAMETERS)} arguments, got {len(args)}")
     k = 1 if (numba.get_num_threads() if threads is None else threads) == 1 else 0
     arg_types = tuple(numba.typeof(a) for a in args)
-    loop = _step_loops.get((k, arg_types))
-    if loop is None:
+    entry = _step_loops.get((k, arg_types))
+    if entry is None:
         by_name = dict(zip(_STEP_PARAMETERS, arg_types))
-        forces = numba.types.void(*(by_name[name] for name in _FORCE_PARAMETERS))
-        loop = _advance[k].compile((numba.types.FunctionType(forces),) + arg_types)
-        _step_loops[(k, arg_types)] = loop
+        force_types = tuple(by_name[name] for name in _FORCE_PARAMETERS)
+        signature = (numba.types.FunctionType(numba.types.void(*force_types)),) + arg_types
+        # the same function as _advance[k], hence the same cache entries
+        loop = njit(signature, cache=True, nogil=True)(_advance[k].py_func)
+        entry = _step_loops[(k, arg_types)] = (loop, force_types)
+    loop, force_types = entry
+    if load_forces:
+        _internal_forces[k].compile(force_types)
     return loop, _internal_forces[k]
 
 
 def advance(*args):
-    """Advance the state by nsteps explicit steps (:func:`_advance_py`, whose arguments
-    after the force pass ``args`` are), on numba's current thread count."""
+    """Advance the state by nsteps explicit steps on numba's current thread count:
+    :func:`_advance_py` with ``args``, its arguments after the force pass (ExplicitSolver.step
+    keeps the loop of :func:`advance_entry` instead of looking it up at every call)."""
     loop, forces = advance_entry(args)
     return loop(forces, *args)
-
-
-advance.__doc__ += "\n" + _advance_py.__doc__
 
 
 # --------------------------------------------------------------------------------------------
