@@ -187,22 +187,26 @@ def available_bytes() -> float:
     return math.inf if avail is None else float(avail)
 
 
-def warm_factorised_correction(shape: str) -> None:
-    """Build the tiny warm-up model with its integration correction factorised (as
-    for plates of more than a few thousand particles; the tiny one is solved matrix-free,
-    sphshell.model.MATRIX_FREE_ROWS): the first use of SuperLU and of the BLAS it calls
-    allocates about 2.6 MB for the rest of the process, a fixed cost like the compiled kernels.
-    Without it the 25 000 plate's peak counted that: 1.47 -> 1.57 kB per particle. It runs
-    before the usual warm-up, so that the heap the measured set-up starts from is the one the
-    usual warm-up leaves (after it instead: the 2 500 cylinder, which has no correction,
-    1.18 -> 1.53 kB per particle, allocator state alone)."""
+def warm_large_model_paths(shape: str) -> None:
+    """Build the tiny warm-up model the way plates of more than a few thousand particles are
+    built: its neighbour lists by the compiled cell search (the tiny one takes SciPy's k-d tree,
+    sphshell.neighbours.COMPILED_SEARCH_FROM) and its integration correction factorised (the
+    tiny one is solved matrix-free, sphshell.model.MATRIX_FREE_ROWS). Loading the cell
+    search's compiled kernels, and the first use of SuperLU and of the BLAS it calls (about
+    2.6 MB), are fixed costs of the process like the other kernels: without this the measured
+    set-up counted them (cell search: plate 2 500 1.94 kB per particle, 25 000 1.52; SuperLU:
+    25 000 1.47 -> 1.57 kB). It runs before the usual warm-up, so that the heap the measured
+    set-up starts from is the one the usual warm-up leaves (after it instead: the 2 500
+    cylinder, which has no correction, 1.18 -> 1.53 kB per particle, allocator state alone)."""
     import sphshell.model as model_module
-    saved = model_module.MATRIX_FREE_ROWS
+    import sphshell.neighbours as neighbours_module
+    saved = model_module.MATRIX_FREE_ROWS, neighbours_module.COMPILED_SEARCH_FROM
     model_module.MATRIX_FREE_ROWS = 0
+    neighbours_module.COMPILED_SEARCH_FROM = 0
     try:
         build(50, 1, shape)
     finally:
-        model_module.MATRIX_FREE_ROWS = saved
+        model_module.MATRIX_FREE_ROWS, neighbours_module.COMPILED_SEARCH_FROM = saved
 
 
 def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
@@ -212,7 +216,7 @@ def peak_memory_child(n: int, thread_counts, shape: str = "plate") -> dict:
     # estimate runs on the measured build's thread count, whose force-pass variant it loads
     # (on 1 thread the 2-thread variant was loaded in the measured set-up: about 1.5 MB, 0.6
     # kB per particle of the cylinder at N = 2 500)
-    warm_factorised_correction(shape)
+    warm_large_model_paths(shape)
     warm = build(50, thread_counts[-1], shape, global_estimate=True)
     for k in thread_counts:
         timed_batch(warm, k, 2)
