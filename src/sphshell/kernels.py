@@ -41,7 +41,9 @@ is unchanged).
 
 Performance notes. Each per-particle loop exists twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
-that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`). The
+that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`); the
+step loop receives the force pass of its chain as a first-class function rather than linking
+it in (:func:`advance_entry`), so that the two compile independently. The
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
 started (a few microseconds each, six to eight per step, noticeable in small models), and a
 one-thread run compiles serial code only (the parallel chain more than doubled the cold-start
