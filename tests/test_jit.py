@@ -13,7 +13,7 @@ import textwrap
 
 import pytest
 
-CHILD = textwrap.dedent("""
+LISTENER = textwrap.dedent("""
     import json, sys
     from numba.core import event
     compiled = []
@@ -23,6 +23,9 @@ CHILD = textwrap.dedent("""
         def on_end(self, ev):
             compiled.append(ev.data["dispatcher"].py_func.__name__)
     event.register("numba:compile", Listener())
+""")  # the names of the functions numba compiles, in compiled
+
+CHILD = LISTENER + textwrap.dedent("""
     from sphshell import jit, kernels
     threads = int(sys.argv[1])
     if sys.argv[2] == "no-helper":  # the helper cannot be started: all compiles here
@@ -81,16 +84,7 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert "_strains_and_resultants_py_serial" not in cold["compiled"]
 
 
-SHARE_THEN_HELPER = textwrap.dedent("""
-    import json, sys
-    from numba.core import event
-    compiled = []
-    class Listener(event.Listener):
-        def on_start(self, ev):
-            pass
-        def on_end(self, ev):
-            compiled.append(ev.data["dispatcher"].py_func.__name__)
-    event.register("numba:compile", Listener())
+SHARE_THEN_HELPER = LISTENER + textwrap.dedent("""
     from sphshell import jit
     from sphshell.explicit import Mechanics, State, Workspace, force_call_arguments
     if sys.argv[1] == "share":  # this process's share of the force pass, as precompile_explicit

@@ -126,15 +126,12 @@ def _cell_keys(X, lo, cell, dims):
 
 
 @njit(cache=True)
-def _lower_bound(sorted_keys, c):
-    """The first index i with sorted_keys[i] >= c (len if none): np.searchsorted's default,
-    by bisection; a loop of a few lines compiles in a fraction of a second, where numba's
-    np.searchsorted costs about one (a cold start compiles this search twice)."""
-    lo = 0
-    hi = len(sorted_keys)
+def _first_at_least(keys, lo, hi, c):
+    """The first index i of lo <= i < hi with keys[i] >= c (hi if none), keys sorted there:
+    np.searchsorted's default, by bisection."""
     while lo < hi:
         mid = (lo + hi) // 2
-        if sorted_keys[mid] < c:
+        if keys[mid] < c:
             lo = mid + 1
         else:
             hi = mid
@@ -166,7 +163,7 @@ def _lists(X, h, support, key, order, skey, dims, ptr, idx, fill):
                     if kk < 0 or kk >= n2:
                         continue
                     c = (ii * n1 + jj) * n2 + kk
-                    s = _lower_bound(skey, c)
+                    s = _first_at_least(skey, 0, n, c)
                     while s < n and skey[s] == c:
                         b = order[s]
                         s += 1
@@ -222,15 +219,7 @@ def _reverse(ptr, idx, rev):
     for a in range(n):
         for p in range(ptr[a], ptr[a + 1]):
             b = idx[p]
-            lo = ptr[b]
-            hi = ptr[b + 1]
-            while lo < hi:
-                m = (lo + hi) // 2
-                if idx[m] < a:
-                    lo = m + 1
-                else:
-                    hi = m
-            rev[p] = lo
+            rev[p] = _first_at_least(idx, ptr[b], ptr[b + 1], a)
 
 
 def _reverse_by_sorting(ptr, idx):
