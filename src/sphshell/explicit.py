@@ -319,9 +319,10 @@ def resultants_of(model: Model, x, d) -> np.ndarray:
 
 def step_arguments(mech: Mechanics, boundary, state: State, ws: Workspace,
                    settings: ExplicitSettings, dt: float, nsteps: int) -> tuple:
-    """The arguments of :func:`sphshell.kernels.advance`: ``nsteps`` steps of ``dt`` from the
-    state, with the boundary conditions (:func:`sphshell.boundary.compile_boundary`) and the
-    workspace that receives the forces (also what sphshell.jit compiles)."""
+    """The arguments of the step loop (:func:`sphshell.kernels.advance_entry`: those of
+    :func:`sphshell.kernels._advance_py` after its force pass): ``nsteps`` steps of ``dt``
+    from the state, with the boundary conditions (:func:`sphshell.boundary.compile_boundary`)
+    and the workspace that receives the forces (also what sphshell.jit compiles)."""
     s, m, st = settings, mech.model, state
     nb, mat = m.neighbours, m.material
     return (
@@ -801,7 +802,7 @@ class ExplicitSolver:
         self.step_count += int(nsteps)
 
     def step_arguments(self, nsteps: int) -> tuple:
-        """The arguments of :func:`sphshell.kernels.advance` for ``nsteps`` steps."""
+        """The arguments of the step loop for ``nsteps`` steps (:func:`step_arguments`)."""
         return step_arguments(self.mech, self.boundary, self.state, self.ws, self.settings,
                               self.dt, nsteps)
 

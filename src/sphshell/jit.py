@@ -46,7 +46,7 @@ from .geometry import rectangular_plate
 from .material import ElasticMaterial
 from .model import model_from_geometry
 
-HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process before compiling here
+HELPER_TIMEOUT_S = 300.0  # longest wait for the helper process (then the run compiles the rest)
 
 
 def cache_is_cold(dispatcher) -> bool:
@@ -140,7 +140,7 @@ def _start_helper(threads: int) -> subprocess.Popen:
     src = str(Path(__file__).resolve().parents[1])  # import this very package in the helper
     env["PYTHONPATH"] = os.pathsep.join(p for p in (src, env.get("PYTHONPATH")) if p)
     return subprocess.Popen([sys.executable, "-m", "sphshell.jit", str(int(threads))],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
 def _wait(proc: subprocess.Popen) -> None:

@@ -884,7 +884,8 @@ _integrate_pass = _integrate_serial  # the loop a pass calls; rebound per chain 
 def _integrate_velocities_py(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                              v_new, omega_new):
     """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
-    internal and damping forces (the loads are added by :func:`advance`, load by load)."""
+    internal and damping forces (the loads are added by the step loop, :func:`_advance_py`,
+    load by load)."""
     _integrate_pass(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
                     v_new, omega_new)
 
@@ -1216,9 +1217,10 @@ _step_loops = {}  # (variant, argument types) -> (step loop, force pass argument
 
 
 def advance_entry(args, threads=None, load_forces=True):
-    """(loop, forces): the compiled step loop for the arguments ``args`` of :func:`advance` on
-    ``threads`` (default: numba's current count), compiled or loaded from the cache if needed
-    but not run, and the internal-force pass to call it with, ``loop(forces, *args)``.
+    """(loop, forces): the compiled step loop for ``args``, the arguments of :func:`_advance_py`
+    after its force pass, on ``threads`` (default: numba's current count), compiled or loaded
+    from the cache if needed but not run, and the internal-force pass to call it with:
+    ``loop(forces, *args)`` advances the state (ExplicitSolver.step keeps the pair).
 
     The loop receives the force pass of the same variant as a first-class function (its
     address), of the signature that the argument types give it: it is compiled without the
@@ -1230,7 +1232,8 @@ def advance_entry(args, threads=None, load_forces=True):
     call (a tuple of types; passing it as a first-class function would otherwise compile it
     a second time under another key); the precompilation leaves that to its helper."""
     if len(args) != len(_STEP_PARAMETERS):
-        raise TypeError(f"advance takes {len(_STEP_PARAMETERS)} arguments, got {len(args)}")
+        raise TypeError(f"the step loop takes {len(_STEP_PARAMETERS)} arguments, "
+                        f"got {len(args)}")
     k = 1 if (numba.get_num_threads() if threads is None else threads) == 1 else 0
     arg_types = tuple(numba.typeof(a) for a in args)
     entry = _step_loops.get((k, arg_types))
@@ -1245,14 +1248,6 @@ def advance_entry(args, threads=None, load_forces=True):
     if load_forces:
         _internal_forces[k].compile(force_types)
     return loop, _internal_forces[k]
-
-
-def advance(*args):
-    """Advance the state by nsteps explicit steps on numba's current thread count:
-    :func:`_advance_py` with ``args``, its arguments after the force pass (ExplicitSolver.step
-    keeps the loop of :func:`advance_entry` instead of looking it up at every call)."""
-    loop, forces = advance_entry(args)
-    return loop(forces, *args)
 
 
 # --------------------------------------------------------------------------------------------
