@@ -91,11 +91,11 @@ def test_kdtree_search_gives_the_cell_search_lists(case):
     X, h = _search_cases()[case]
     assert len(X) < nbs.COMPILED_SEARCH_FROM  # find_neighbours takes the k-d tree here
     small = nbs.find_neighbours(X, h)
-    cells = nbs._cell_search(np.ascontiguousarray(X, dtype=float), h, False)
-    rev = np.empty(len(cells.idx), dtype=nbs.INDEX)  # by the compiled bisection (large models)
-    nbs._reverse(cells.ptr, cells.idx, rev)
-    assert len(cells.idx) > 4 * len(X)
-    for a, b in ((small.ptr, cells.ptr), (small.idx, cells.idx), (small.rev, rev)):
+    ptr, idx = nbs._cell_search(np.ascontiguousarray(X, dtype=float), h)
+    rev = np.empty(len(idx), dtype=nbs.INDEX)  # by the compiled bisection (large models)
+    nbs._reverse(ptr, idx, rev)
+    assert len(idx) > 4 * len(X)
+    for a, b in ((small.ptr, ptr), (small.idx, idx), (small.rev, rev)):
         assert a.dtype == b.dtype and np.array_equal(a, b)
 
 

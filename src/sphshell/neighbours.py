@@ -85,7 +85,7 @@ class NeighbourList:
     def with_reverse(self) -> "NeighbourList":
         """The same lists with ``rev`` (the reverse-pair positions) computed."""
         if len(self.ptr) - 1 < COMPILED_SEARCH_FROM:
-            return NeighbourList(self.ptr, self.idx, _reverse_by_sorting(self.ptr, self.idx))
+            return NeighbourList(self.ptr, self.idx, _reverse_by_sorting(self.owner, self.idx))
         rev = np.empty(len(self.idx), dtype=INDEX)
         _reverse(self.ptr, self.idx, rev)
         return NeighbourList(self.ptr, self.idx, rev)
@@ -222,15 +222,20 @@ def _reverse(ptr, idx, rev):
             rev[p] = _first_at_least(idx, ptr[b], ptr[b + 1], a)
 
 
-def _reverse_by_sorting(ptr, idx):
-    """The reverse-pair positions of sorted symmetric lists, by one sort: ordered by (b, a),
-    the reverse pairs (b, a) are the pairs themselves in list order, so the k-th of them is
-    the reverse of pair k."""
-    owner = np.repeat(np.arange(len(ptr) - 1, dtype=np.int64), np.diff(ptr))
+def _reverse_by_sorting(owner, idx):
+    """The reverse-pair positions of sorted symmetric lists (pair p = (owner[p], idx[p])), by
+    one sort: ordered by (b, a), the reverse pairs (b, a) are the pairs themselves in list
+    order, so the k-th of them is the reverse of pair k."""
     by_reverse = np.lexsort((owner, idx))
     rev = np.empty(len(idx), dtype=INDEX)
     rev[by_reverse] = np.arange(len(idx), dtype=INDEX)
     return rev
+
+
+def _largest_cutoff(h) -> float:
+    """A hair above the largest cut-off 2 max(h): no pair lost to rounding, in the k-d tree's
+    query or in the cell search's binning (two neighbours never more than one cell apart)."""
+    return SUPPORT * float(np.max(h)) * (1.0 + 1e-9)
 
 
 def _lists_by_kdtree(X, h):
@@ -240,8 +245,7 @@ def _lists_by_kdtree(X, h):
     from scipy.spatial import cKDTree
 
     n = len(X)
-    cut = SUPPORT * float(np.max(h)) * (1.0 + 1e-9)  # a hair above: no pair lost to rounding
-    pairs = cKDTree(X).query_pairs(cut, output_type="ndarray").astype(np.int64)
+    pairs = cKDTree(X).query_pairs(_largest_cutoff(h), output_type="ndarray").astype(np.int64)
     a, b = pairs[:, 0], pairs[:, 1]
     d0 = X[b, 0] - X[a, 0]
     d1 = X[b, 1] - X[a, 1]
@@ -265,19 +269,16 @@ def find_neighbours(positions: np.ndarray, h: np.ndarray, reverse: bool = True
     X = np.ascontiguousarray(positions, dtype=np.float64)
     h = np.ascontiguousarray(h, dtype=np.float64)
     n = len(X)
-    if n < COMPILED_SEARCH_FROM:
-        nb = NeighbourList(*_lists_by_kdtree(X, h), np.zeros(0, dtype=INDEX))
-        return nb.with_reverse() if reverse else nb
-    return _cell_search(X, h, reverse)
+    ptr, idx = _lists_by_kdtree(X, h) if n < COMPILED_SEARCH_FROM else _cell_search(X, h)
+    nb = NeighbourList(ptr, idx, np.zeros(0, dtype=INDEX))
+    return nb.with_reverse() if reverse else nb
 
 
-def _cell_search(X, h, reverse: bool) -> NeighbourList:
-    """find_neighbours by the compiled cell search (module doc)."""
+def _cell_search(X, h):
+    """(ptr, idx) of the lists by the compiled cell search (module doc)."""
     n = len(X)
     lo = X.min(axis=0)
-    # edge a hair above the largest cut-off, so that rounding in the binning never separates
-    # two neighbours by more than one cell
-    cell = SUPPORT * float(np.max(h)) * (1.0 + 1e-9)
+    cell = _largest_cutoff(h)  # cell edge
     dims = (np.floor((X.max(axis=0) - lo) / cell).astype(np.int64) + 1)
     if float(np.prod(dims.astype(float))) > 2.0 ** 62:
         raise ValueError("neighbour search: bounding box too large for the cell grid")
@@ -292,5 +293,4 @@ def _cell_search(X, h, reverse: bool) -> NeighbourList:
         raise ValueError(f"neighbour search: {ptr[-1]} pairs exceed the int32 indices")
     idx = np.empty(ptr[-1], dtype=INDEX)
     _lists(X, h, SUPPORT, key, order, skey, dims, ptr, idx, True)
-    nb = NeighbourList(ptr, idx, np.zeros(0, dtype=INDEX))
-    return nb.with_reverse() if reverse else nb
+    return ptr, idx
