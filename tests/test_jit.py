@@ -1,6 +1,6 @@
 """Compilation ahead of a run on two processes (sphshell.jit): with a cold cache, the helper
 process compiles the force pass and then the time-step estimate's products and the field
-output's resultants, this one its share of the force pass (the last phase's gathers), the
+output's resultants, this one its share of the force pass (the gather of a chunk range), the
 parts of the step loop and the step loop itself (which takes the force pass as a first-class
 function, so that it compiles without it); every kernel ends with one compiled signature (the
 warm-up calls use the step loop's argument types), and a warm cache starts nothing."""
@@ -42,8 +42,11 @@ CHILD = LISTENER + textwrap.dedent("""
     solver.resultants()
     loops = [loop for loop, _ in kernels._step_loops.values()]  # the step loop (advance_entry)
     parts = [*loops, kernels._internal_forces[k], kernels._constrain,
-             kernels._integrate_velocities[k], kernels._update_configuration[k],
-             kernels._normal_filter[k], (kernels._energy_parallel, kernels._energy_serial)[k],
+             (kernels._integrate_parallel, kernels._integrate_serial)[k],
+             (kernels._update_parallel, kernels._update_serial)[k],
+             (kernels._filter_average_parallel, kernels._filter_average_serial)[k],
+             (kernels._filter_rotate_parallel, kernels._filter_rotate_serial)[k],
+             (kernels._energy_parallel, kernels._energy_serial)[k],
              kernels.perturbed_configuration, kernels.add_generalized_forces,
              kernels._strains_and_resultants[k]]
     print(json.dumps({"cold_before": cold_before, "did": did,
@@ -73,7 +76,7 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     assert cold["cold_before"] and cold["did"] and not cold["cold_after"]
     # the force pass was compiled by the helper process and loaded here from the cache
     assert "_internal_forces_py_serial" not in cold["compiled"]
-    assert "_bands_loop_serial" not in cold["compiled"]
+    assert "_hourglass_chunk" not in cold["compiled"]
     assert "_strains_range" not in cold["compiled"]
     assert "_advance_py_serial" in cold["compiled"]
     assert "_constrain" in cold["compiled"]
@@ -81,7 +84,7 @@ def test_cold_cache_compiles_force_pass_in_helper(cold_then_warm):
     # each: the same types); the step loop compiled here without the force pass
     assert "perturbed_configuration" not in cold["compiled"]
     assert "add_generalized_forces" not in cold["compiled"]
-    assert "_strains_and_resultants_py_serial" not in cold["compiled"]
+    assert "_strains_loop_serial" not in cold["compiled"]
 
 
 SHARE_THEN_HELPER = LISTENER + textwrap.dedent("""
@@ -92,7 +95,7 @@ SHARE_THEN_HELPER = LISTENER + textwrap.dedent("""
         mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
         st = State.reference(model)
         ws = Workspace.allocate(model.n, outputs=False)
-        jit.compile_force_share(force_call_arguments(mech, st.x, st.v, st.d, ws), 1)
+        jit.compile_force_share(force_call_arguments(mech, st.x, st.v, st.d, ws))
     else:  # then the helper's work, in another process on the same cache
         jit._helper_main(["1"])
     print(json.dumps(compiled))
@@ -107,11 +110,11 @@ def test_helper_loads_this_process_share_of_the_force_pass(tmp_path):
                              text=True, env=env, timeout=600)
         assert out.returncode == 0, out.stderr
         runs[step] = json.loads(out.stdout.strip().splitlines()[-1])
-    assert {"_band_gathers_loop_serial", "_gather_range"} <= set(runs["share"])
+    assert "_gather_range" in runs["share"]
+    assert not {"_internal_forces_py_serial", "_hourglass_chunk"} & set(runs["share"])
     # the helper compiled the rest of the force pass and found the share in the cache (with
     # other argument types it would have compiled it again)
     assert "_internal_forces_py_serial" in runs["helper"]
-    assert "_band_gathers_loop_serial" not in runs["helper"]
     assert "_gather_range" not in runs["helper"]
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):

@@ -11,8 +11,8 @@ compiles the internal-force pass (about 7 s here) and the step loop with its par
    time-step estimate's products (which the solver's set-up calls) and the field output's
    resultants; the CLI starts it as soon as the case file is read, :func:`start_early`, so
    that the model's set-up runs beside it;
-2. meanwhile this process compiles its share of the force pass first (the last phase's
-   gathers, :func:`compile_force_share`, which the helper finds in the cache when it gets
+2. meanwhile this process compiles its share of the force pass first (the gather of a chunk
+   range, :func:`compile_force_share`, which the helper finds in the cache when it gets
    there), then the parts of the step loop (velocity update, constraints, energy pass,
    configuration update, normal filter) by calling them on the same tiny model with the
    argument types the step loop passes, then the step loop itself, which takes the force pass
@@ -92,9 +92,9 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     dt, damping, alpha = 1e-6, 0.0, 0.01
     rot_free = np.empty(m.n, np.bool_)
     rot_free[:] = b.rot_mode == 0
-    kernels._integrate_velocities[k](dt, mech.mass, mech.inertia, damping, ws.f_cons,
-                                     ws.f_visc, ws.tau, st.d, st.v, st.omega, ws.v_new,
-                                     ws.omega_new)
+    (kernels._integrate_parallel, kernels._integrate_serial)[k](
+        dt, mech.mass, mech.inertia, damping, ws.f_cons, ws.f_visc, ws.tau, st.d, st.v,
+        st.omega, ws.v_new, ws.omega_new)
     kernels._constrain(dt, dt, m.positions, st.x, st.R, st.d, mech.mass, mech.inertia,
                        b.trans_mode, b.pt_p, b.pt_c, b.pt_val, b.pt_amp, b.rot_mode, b.rot_p,
                        b.rot_axes, b.rot_naxes, b.rot_material, b.pr_p, b.pr_vec, b.pr_amp,
@@ -104,21 +104,27 @@ def compile_step_parts(mech: Mechanics, boundary, state: State, ws: Workspace,
     (kernels._energy_parallel, kernels._energy_serial)[k](
         damping, mech.mass, mech.inertia, ws.reaction_force, ws.reaction_moment,
         ws.reaction_rows, ws.f_visc, st.v, ws.v_new, st.omega, ws.omega_new)
-    kernels._update_configuration[k](dt, m.normals, st.x, st.v, st.omega, st.R, st.d)
+    (kernels._update_parallel, kernels._update_serial)[k](dt, m.normals, st.x, st.v, st.omega,
+                                                          st.R, st.d)
     nb = m.neighbours
-    kernels._normal_filter[k](alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, rot_free,
-                              m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
+    (kernels._filter_average_parallel, kernels._filter_average_serial)[k](
+        alpha, nb.ptr, nb.idx, m.pair_kernel, m.h, m.areas, m.normals, st.R, st.d, ws.v_new,
+        ws.work)
+    (kernels._filter_rotate_parallel, kernels._filter_rotate_serial)[k](
+        rot_free, m.normals, st.R, st.d, ws.v_new, ws.tau, ws.work)
 
 
-def compile_force_share(args: tuple, threads: int) -> None:
-    """Compile the force pass's last phase for ``threads`` (the gathers beside the band edges,
-    :func:`sphshell.kernels._band_gathers_loop`, and the gather of a chunk range it shares
-    with the bands) by calling it on the force pass's arguments ``args``: this process's share
-    of the force pass, which the helper then loads from the cache."""
-    numba.set_num_threads(threads)
+def compile_force_share(args: tuple) -> None:
+    """Compile the force pass's gather of a chunk range (pass 3,
+    :func:`sphshell.kernels._gather_range`, which its loops call) for the force pass's
+    arguments ``args`` by calling it on an empty range: this process's share of the force
+    pass, which the helper then loads from the cache. Numba compiles a callee, or loads it,
+    by its argument types, which the force pass's calls give it as these do (chunk bounds are
+    int64, like the plain integers here), serial and parallel alike."""
     by_name = dict(zip(inspect.signature(kernels._internal_forces_py).parameters, args))
-    loop = (kernels._band_gathers_parallel, kernels._band_gathers_serial)[_variant(threads)]
-    loop(*(by_name[name] for name in inspect.signature(kernels._band_gathers_loop).parameters))
+    kernels._gather_range(0, 0, *(by_name[name] for name in
+                                  tuple(inspect.signature(kernels._gather_range.py_func)
+                                        .parameters)[2:]))
 
 
 def compile_estimate_products(mech: Mechanics, ws: Workspace) -> None:
@@ -211,7 +217,7 @@ def precompile_explicit(threads: int) -> bool:
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     state = State.reference(model)
     ws = Workspace.allocate(model.n, outputs=False)
-    compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws), threads)
+    compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws))
     compile_step_parts(mech, boundary, state, ws, threads)
     # the step loop, which takes the force pass as a first-class function: compiled without
     # it, so with no wait for the helper's force pass (kernels.advance_entry)

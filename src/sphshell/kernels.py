@@ -41,7 +41,11 @@ is unchanged).
 
 Performance notes. Each per-particle loop exists twice from the same code: with
 ``parallel=True`` (prange) and as a serial twin (prange runs as range), and so does everything
-that calls the loops (the passes, ``internal_forces``, ``advance``; :func:`_variants`); the
+that calls the loops (``advance``, ``hourglass_and_viscosity``; :func:`_variants`). Calls are
+kept one level deep where they can be: the force pass's three phases are prange loops of one
+function, the step loop calls the per-particle loops themselves, and the single-pass entry
+points are the loops (numba links each callee's code into every caller's module, which
+optimises and compiles it again, so each level was one more copy to compile). The
 step loop receives the force pass of its chain as a first-class function rather than linking
 it in (:func:`advance_entry`), so that the two compile independently. The
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
@@ -275,6 +279,12 @@ def _strains_range(lo, hi, x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref
 
 def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E, nu,
                   kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
+    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
+
+    grad_d (n, 3, 2), strain (n, 8) and res (n, 8) are outputs only (for the tangent and the
+    user): passed with no rows, they are not written (the explicit time loop does not keep
+    them). Passed with P of no rows, grad_x, P, Q, S and energy are not written either: the
+    resultants (and strains) of a state alone, which the explicit field output forms on demand."""
     n = x.shape[0]
     for j in prange((n + BLOCK - 1) // BLOCK):
         _strains_range(j * BLOCK, min(n, (j + 1) * BLOCK), x, d, ptr, idx, G, K, metric_ref,
@@ -282,26 +292,11 @@ def _strains_loop(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, t
                        res, strain, energy)
 
 
-_strains_parallel, _strains_serial = _twins(_strains_loop)
-_strains_pass = _strains_serial  # the loop a pass calls; rebound per chain by _variants
-
-
-def _strains_and_resultants_py(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick,
-                               E, nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy):
-    """Pass 1: corrected gradients, strains (Eqs. 14-18), resultants (Eq. 19), dPi/d(grad).
-
-    grad_d (n, 3, 2), strain (n, 8) and res (n, 8) are outputs only (for the tangent and the
-    user): passed with no rows, they are not written (the explicit time loop does not keep
-    them). Passed with P of no rows, grad_x, P, Q, S and energy are not written either: the
-    resultants (and strains) of a state alone, which the explicit field output forms on demand."""
-    _strains_pass(x, d, ptr, idx, G, K, metric_ref, curv_ref, shear_ref, area, thick, E,
-                  nu, kshear, grad_x, grad_d, P, Q, S, res, strain, energy)
-
-
-_strains_and_resultants = _variants(_strains_and_resultants_py,
-                                     _strains_pass=(_strains_parallel, _strains_serial))
+# the loops themselves are the entry points (no function that calls them: each level of call
+# is one more copy of the callee's code to compile, _internal_forces_py)
+_strains_and_resultants = _twins(_strains_loop)
 strains_and_resultants = _by_threads(_strains_and_resultants, "strains_and_resultants",
-                                     _strains_and_resultants_py.__doc__)
+                                     _strains_loop.__doc__)
 
 
 @njit(cache=True)
@@ -588,24 +583,16 @@ def _gather_range(lo, hi, d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
 
 
 def _gather_loop(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
+    """Pass 3: f_b = -dPi/dx_b (Eq. 21), added to the hourglass force that pass 2 left in f_cons,
+    and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
     n = d.shape[0]
     for j in prange((n + BLOCK - 1) // BLOCK):
         _gather_range(j * BLOCK, min(n, (j + 1) * BLOCK), d, ptr, idx, rev, G, gsum, P, Q, S,
                       f_cons, tau)
 
 
-_gather_parallel, _gather_serial = _twins(_gather_loop)
-_gather_pass = _gather_serial  # the loop a pass calls; rebound per chain by _variants
-
-
-def _gather_forces_py(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
-    """Pass 3: f_b = -dPi/dx_b (Eq. 21), added to the hourglass force that pass 2 left in f_cons,
-    and the director moment m_b = -d_b x dPi/dd_b (Eq. 23)."""
-    _gather_pass(d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau)
-
-
-_gather_forces = _variants(_gather_forces_py, _gather_pass=(_gather_parallel, _gather_serial))
-gather_forces = _by_threads(_gather_forces, "gather_forces", _gather_forces_py.__doc__)
+_gather_forces = _twins(_gather_loop)
+gather_forces = _by_threads(_gather_forces, "gather_forces", _gather_loop.__doc__)
 
 
 # --------------------------------------------------------------------------------------------
@@ -772,10 +759,26 @@ def _band_bounds(nc, nb, r):
     return s, e, e if last else e - 1, s if first else s + 2, e if last else e - 2
 
 
-def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
-                shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
-                mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
-                f_cons, tau):
+def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
+                        shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
+                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
+                        energy, f_visc, e_hg, f_cons, tau):
+    """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments.
+
+    The passes run fused, chunk by chunk of NeighbourList.chunks, so that the data one pass
+    leaves is still in the cache when the next one reads it: chunk c gets pass 1, chunk c - 1
+    pass 2 and chunk c - 2 pass 3 (a pair reaches at most into the next chunk). The chunks are
+    grouped into bands (:func:`band_count`) that run in parallel; what a band needs from its
+    neighbours comes after: the pass 2 of each band's last chunk, which adds to the next band's
+    first chunk, and then the pass 3 of the chunks next to a band edge. The order of every sum
+    depends on the lists only, so the result does not depend on the thread count.
+
+    The three phases are three prange loops of this one function rather than functions of
+    their own: numba links every callee's code into each caller's module, where it is
+    optimised and compiled to machine code again, so each level of call between the step and
+    the pair loops was a copy of them to compile (the paper's column, cold: the solver's
+    set-up 8.8-9.6 -> 6.8-7.5 s, three alternated runs each).
+    """
     nc = chunks.shape[0] - 1
     nb = band_count(nc)
     for r in prange(nb):
@@ -796,67 +799,20 @@ def _bands_loop(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, c
             if g_lo <= g < g_hi:
                 _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
                               f_cons, tau)
+    if nb > 1:
+        for r in prange(nb - 1):  # the last chunk of band r (k_end) adds to the first of r + 1
+            _hourglass_chunk(_band_bounds(nc, nb, r)[2], chunks, x, v, d, X, N0, ptr, idx,
+                             basis_inv, wk, h, c_hg, hg_normal, area, thick, E, nu, kshear, rho,
+                             mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
+        for r in prange(nb):
+            s, e, _, g_lo, g_hi = _band_bounds(nc, nb, r)
+            for g in range(s, e):
+                if g < g_lo or g >= g_hi:  # the pass 3 that the band left (_band_bounds)
+                    _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q,
+                                  S, f_cons, tau)
 
 
-def _band_edges_loop(chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal, area,
-                     thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S, f_cons, f_visc,
-                     e_hg):
-    nc = chunks.shape[0] - 1
-    nb = band_count(nc)
-    for r in prange(nb - 1):  # the last chunk of band r (k_end) adds to the first of r + 1
-        _hourglass_chunk(_band_bounds(nc, nb, r)[2], chunks, x, v, d, X, N0, ptr, idx,
-                         basis_inv, wk, h, c_hg, hg_normal, area, thick, E, nu, kshear, rho,
-                         mu_visc, c_sound, grad_x, P, S, f_cons, f_visc, e_hg)
-
-
-def _band_gathers_loop(d, ptr, idx, rev, chunks, G, gsum, P, Q, S, f_cons, tau):
-    nc = chunks.shape[0] - 1
-    nb = band_count(nc)
-    for r in prange(nb):
-        s, e, _, g_lo, g_hi = _band_bounds(nc, nb, r)
-        for g in range(s, e):
-            if g < g_lo or g >= g_hi:  # the pass 3 that the band left (_band_bounds)
-                _gather_range(chunks[g], chunks[g + 1], d, ptr, idx, rev, G, gsum, P, Q, S,
-                              f_cons, tau)
-
-
-_bands_parallel, _bands_serial = _twins(_bands_loop)
-_band_edges_parallel, _band_edges_serial = _twins(_band_edges_loop)
-_band_gathers_parallel, _band_gathers_serial = _twins(_band_gathers_loop)
-_bands_pass = _bands_serial  # the loops the force pass calls; rebound per chain by _variants
-_band_edges_pass = _band_edges_serial
-_band_gathers_pass = _band_gathers_serial
-
-
-def _internal_forces_py(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
-                        shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg,
-                        hg_normal, mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain,
-                        energy, f_visc, e_hg, f_cons, tau):
-    """All three passes: conservative force f_cons = -dPi/dx, viscous force, moments.
-
-    The passes run fused, chunk by chunk of NeighbourList.chunks, so that the data one pass
-    leaves is still in the cache when the next one reads it: chunk c gets pass 1, chunk c - 1
-    pass 2 and chunk c - 2 pass 3 (a pair reaches at most into the next chunk). The chunks are
-    grouped into bands (:func:`band_count`) that run in parallel; what a band needs from its
-    neighbours comes after: the pass 2 of each band's last chunk, which adds to the next band's
-    first chunk, and then the pass 3 of the chunks next to a band edge. The order of every sum
-    depends on the lists only, so the result does not depend on the thread count.
-    """
-    _bands_pass(x, v, d, X, N0, ptr, idx, rev, chunks, G, gsum, K, metric_ref, curv_ref,
-                shear_ref, basis_inv, wk, h, area, thick, E, nu, kshear, rho, c_hg, hg_normal,
-                mu_visc, c_sound, grad_x, grad_d, P, Q, S, res, strain, energy, f_visc, e_hg,
-                f_cons, tau)
-    if band_count(chunks.shape[0] - 1) > 1:
-        _band_edges_pass(chunks, x, v, d, X, N0, ptr, idx, basis_inv, wk, h, c_hg, hg_normal,
-                         area, thick, E, nu, kshear, rho, mu_visc, c_sound, grad_x, P, S,
-                         f_cons, f_visc, e_hg)
-        _band_gathers_pass(d, ptr, idx, rev, chunks, G, gsum, P, Q, S, f_cons, tau)
-
-
-_internal_forces = _variants(_internal_forces_py,
-                              _bands_pass=(_bands_parallel, _bands_serial),
-                              _band_edges_pass=(_band_edges_parallel, _band_edges_serial),
-                              _band_gathers_pass=(_band_gathers_parallel, _band_gathers_serial))
+_internal_forces = _twins(_internal_forces_py)
 internal_forces = _by_threads(_internal_forces, "internal_forces", _internal_forces_py.__doc__)
 
 
@@ -865,6 +821,9 @@ internal_forces = _by_threads(_internal_forces, "internal_forces", _internal_for
 # --------------------------------------------------------------------------------------------
 def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega, v_new,
                     omega_new):
+    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
+    internal and damping forces (the loads are added by the step loop, :func:`_advance_py`,
+    load by load)."""
     n = v.shape[0]
     for a in prange(n):
         for k in range(3):
@@ -879,19 +838,6 @@ def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega
 
 _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
 _integrate_pass = _integrate_serial  # the loop a pass calls; rebound per chain by _variants
-
-
-def _integrate_velocities_py(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
-                             v_new, omega_new):
-    """Central differences: v_{n+1/2} = v_{n-1/2} + dt M^-1 f_n (same for the rotations),
-    internal and damping forces (the loads are added by the step loop, :func:`_advance_py`,
-    load by load)."""
-    _integrate_pass(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega,
-                    v_new, omega_new)
-
-
-_integrate_velocities = _variants(_integrate_velocities_py,
-                                  _integrate_pass=(_integrate_parallel, _integrate_serial))
 
 
 @njit(cache=True)
@@ -913,6 +859,11 @@ def _store_rotation(a, n00, n01, n02, n10, n11, n12, n20, n21, n22, N0, R, d):
 
 
 def _update_loop(dt, N0, x, v_new, omega_new, R, d):
+    """x_{n+1} = x_n + dt v_{n+1/2};  R_{n+1} = exp(dt omega) R_n;  d = R N0 (Eqs. 24-25).
+
+    The angular velocity is the axis of its own increment, so the transport W(dtheta) of
+    Eq. (24) leaves it unchanged: W(theta) theta = theta.
+    """
     n = x.shape[0]
     for a in prange(n):
         for k in range(3):
@@ -928,20 +879,14 @@ _update_parallel, _update_serial = _twins(_update_loop)
 _update_pass = _update_serial  # the loop a pass calls; rebound per chain by _variants
 
 
-def _update_configuration_py(dt, N0, x, v_new, omega_new, R, d):
-    """x_{n+1} = x_n + dt v_{n+1/2};  R_{n+1} = exp(dt omega) R_n;  d = R N0 (Eqs. 24-25).
-
-    The angular velocity is the axis of its own increment, so the transport W(dtheta) of
-    Eq. (24) leaves it unchanged: W(theta) theta = theta.
-    """
-    _update_pass(dt, N0, x, v_new, omega_new, R, d)
-
-
-_update_configuration = _variants(_update_configuration_py,
-                                  _update_pass=(_update_parallel, _update_serial))
-
-
 def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work):
+    """Eq. (26), the normal filter's first half: d_filtered = n + alpha (sum_b n_b phi_ab /
+    sum_b phi_ab - n), renormalised, in co-rotated form: n_b is replaced by R_b N_a, the
+    neighbour's rotation applied to the particle's own reference normal. On a flat reference
+    (the paper's cases) this is Eq. (26) exactly; on a curved one it leaves the reference state
+    and rigid rotations untouched, which the raw average of normals does not (it would turn
+    the directors of a curved shell at rest towards their neighbours', feeding energy into
+    it). Its second half, :func:`_filter_rotate_loop`, turns the directors onto d_filtered."""
     n = d.shape[0]
     for a in prange(n):
         work[a] = 0.0
@@ -972,6 +917,9 @@ def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, wor
 
 
 def _filter_rotate_loop(rot_free, N0, R, d, d_filtered, tau, work):
+    """The normal filter's second half: the rotation of each free director onto its filtered
+    normal (:func:`_filter_average_loop`); the work it does against the internal moments
+    (energy it removes) is returned per particle in ``work``."""
     n = d.shape[0]
     for a in prange(n):
         if not rot_free[a]:
@@ -996,26 +944,6 @@ _filter_average_parallel, _filter_average_serial = _twins(_filter_average_loop)
 _filter_rotate_parallel, _filter_rotate_serial = _twins(_filter_rotate_loop)
 _filter_average_pass = _filter_average_serial  # rebound per chain by _variants
 _filter_rotate_pass = _filter_rotate_serial
-
-
-def _normal_filter_py(alpha, ptr, idx, wk, h, area, rot_free, N0, R, d, d_filtered, tau, work):
-    """Eq. (26): n' = n + alpha (sum_b n_b phi_ab / sum_b phi_ab - n), then renormalised,
-    in co-rotated form: n_b is replaced by R_b N_a, the neighbour's rotation applied to the
-    particle's own reference normal. On a flat reference (the paper's cases) this is Eq. (26)
-    exactly; on a curved one it leaves the reference state and rigid rotations untouched,
-    which the raw average of normals does not (it would turn the directors of a curved shell
-    at rest towards their neighbours', feeding energy into it).
-
-    The filter is a rotation of the director; the work it does against the internal moments
-    (energy it removes) is returned per particle in ``work``.
-    """
-    _filter_average_pass(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work)
-    _filter_rotate_pass(rot_free, N0, R, d, d_filtered, tau, work)
-
-
-_normal_filter = _variants(
-    _normal_filter_py, _filter_average_pass=(_filter_average_parallel, _filter_average_serial),
-    _filter_rotate_pass=(_filter_rotate_parallel, _filter_rotate_serial))
 
 
 @njit(cache=True)
@@ -1155,8 +1083,8 @@ def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K,
     basis = np.empty((4, 3))  # scratch of the constraint step
     load_scale = np.empty(len(ld_p))  # amplitude of each load at t (no (n, 3) load array)
     for _ in range(nsteps):
-        _integrate_velocities(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v,
-                              omega, v_new, omega_new)
+        _integrate_pass(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega, v_new,
+                        omega_new)
         for j in range(len(ld_p)):  # the loads f_ext(t), on the loaded particles only
             a = ld_p[j]
             load_scale[j] = amplitude(amp_kind, amp_ptr, amp_t, amp_v, ld_amp[j], t)
@@ -1191,11 +1119,11 @@ def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K,
             acc[4] += removed
             ke -= removed
         acc[5] = ke
-        _update_configuration(dt, N0, x, v, omega, R, d)
+        _update_pass(dt, N0, x, v, omega, R, d)
         if alpha_filter > 0.0:
             # filtered directors go to v_new, free once copied to v (no array of their own)
-            _normal_filter(alpha_filter, ptr, idx, wk, h, area, rot_free, N0, R, d, v_new,
-                           tau, work)
+            _filter_average_pass(alpha_filter, ptr, idx, wk, h, area, N0, R, d, v_new, work)
+            _filter_rotate_pass(rot_free, N0, R, d, v_new, tau, work)
             dissipated = 0.0  # a loop: the sum np.sum forms in numba, without compiling it
             for a in range(n):
                 dissipated += work[a]
@@ -1208,8 +1136,13 @@ def _advance_py(forces, nsteps, dt, t, X, N0, ptr, idx, rev, chunks, G, gsum, K,
     return t
 
 
-_advance = _variants(_advance_py, _integrate_velocities=_integrate_velocities,
-                     _update_configuration=_update_configuration, _normal_filter=_normal_filter,
+# the step loop calls the per-particle loops themselves, not functions that call them: each
+# level of call is one more copy of the callee's code to optimise and compile (numba links
+# callees into each caller's module; _internal_forces_py)
+_advance = _variants(_advance_py, _integrate_pass=(_integrate_parallel, _integrate_serial),
+                     _update_pass=(_update_parallel, _update_serial),
+                     _filter_average_pass=(_filter_average_parallel, _filter_average_serial),
+                     _filter_rotate_pass=(_filter_rotate_parallel, _filter_rotate_serial),
                      _energy_pass=(_energy_parallel, _energy_serial))
 _FORCE_PARAMETERS = tuple(inspect.signature(_internal_forces_py).parameters)
 _STEP_PARAMETERS = tuple(inspect.signature(_advance_py).parameters)[1:]  # all but forces
