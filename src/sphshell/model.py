@@ -518,7 +518,9 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
                              M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
             del S
         C, _ = constraint_matrix(used)
-    dG = (pair_weights() * (C.T @ lam)).reshape(-1, 2)
+    dG = C.T @ lam
+    dG *= pair_weights()  # in place: one 2 npv temporary less next to C
+    dG = dG.reshape(-1, 2)
     del C, lam  # before the weights are formed again or copied (peak memory)
     Gn = np.array(G, dtype=float, copy=True) if form is None else form()
     Gn[active()[0]] += dG
@@ -547,8 +549,12 @@ def _solve_matrix_free(C, w, target):
         wj = np.repeat(w[j0:j1], np.diff(C.indptr[j0:j1 + 1]))
         diag += np.bincount(C.indices[p0:p1], C.data[p0:p1] ** 2 * wj, minlength=m)
         del wj
-    op = spla.LinearOperator((C.shape[0], C.shape[0]), matvec=lambda v: C @ (w * (Ct @ v)),
-                             dtype=float)
+    def apply(v):  # S v = C (w * C^T v), the product scaled in place (one 2 npv temporary)
+        u = Ct @ v
+        u *= w
+        return C @ u
+
+    op = spla.LinearOperator((C.shape[0], C.shape[0]), matvec=apply, dtype=float)
     norm_b = float(np.linalg.norm(target))
     watch = {"it": 0, "best": np.inf, "at": 0}
 
