@@ -96,26 +96,31 @@ SHARE_THEN_HELPER = LISTENER + textwrap.dedent("""
         st = State.reference(model)
         ws = Workspace.allocate(model.n, outputs=False)
         jit.compile_force_share(force_call_arguments(mech, st.x, st.v, st.d, ws))
-    else:  # then the helper's work, in another process on the same cache
-        jit._helper_main(["1"])
+    else:  # then the helper's work (its thread count), in another process on the same cache
+        jit._helper_main([sys.argv[2]])
     print(json.dumps(compiled))
 """)
 
 
-def test_helper_loads_this_process_share_of_the_force_pass(tmp_path):
+@pytest.mark.parametrize("threads, force_pass", [(1, "_internal_forces_py_serial"),
+                                                  (2, "_internal_forces_py")])
+def test_helper_loads_this_process_share_of_the_force_pass(tmp_path, threads, force_pass):
+    """The share (one range kernel, whatever the thread count) is what both variants of the
+    force pass call: the helper of either finds it in the cache."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba_cache"))
     runs = {}
     for step in ("share", "helper"):
-        out = subprocess.run([sys.executable, "-c", SHARE_THEN_HELPER, step], capture_output=True,
-                             text=True, env=env, timeout=600)
+        out = subprocess.run([sys.executable, "-c", SHARE_THEN_HELPER, step, str(threads)],
+                             capture_output=True, text=True, env=env, timeout=600)
         assert out.returncode == 0, out.stderr
         runs[step] = json.loads(out.stdout.strip().splitlines()[-1])
     assert "_gather_range" in runs["share"]
-    assert not {"_internal_forces_py_serial", "_hourglass_chunk"} & set(runs["share"])
+    assert not {force_pass, "_hourglass_chunk"} & set(runs["share"])
     # the helper compiled the rest of the force pass and found the share in the cache (with
     # other argument types it would have compiled it again)
-    assert "_internal_forces_py_serial" in runs["helper"]
+    assert force_pass in runs["helper"]
     assert "_gather_range" not in runs["helper"]
+
 
 def test_warm_up_calls_match_the_step_loop_types(cold_then_warm):
     cold, _ = cold_then_warm

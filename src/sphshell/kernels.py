@@ -44,7 +44,8 @@ Performance notes. Each per-particle loop exists twice from the same code: with
 that calls the loops (``advance``, ``hourglass_and_viscosity``; :func:`_variants`). Calls are
 kept one level deep where they can be: the force pass's three phases are prange loops of one
 function, the step loop calls the per-particle loops themselves, and the single-pass entry
-points are the loops (numba links each callee's code into every caller's module, which
+points are the loops (hourglass_and_viscosity excepted: it zeroes and then runs the two
+colours) (numba links each callee's code into every caller's module, which
 optimises and compiles it again, so each level was one more copy to compile). The
 step loop receives the force pass of its chain as a first-class function rather than linking
 it in (:func:`advance_entry`), so that the two compile independently. The
@@ -837,7 +838,7 @@ def _integrate_loop(dt, mass, inertia, damping, f_cons, f_visc, tau, d, v, omega
 
 
 _integrate_parallel, _integrate_serial = _twins(_integrate_loop)
-_integrate_pass = _integrate_serial  # the loop a pass calls; rebound per chain by _variants
+_integrate_pass = _integrate_serial  # the loop the step loop calls; rebound per chain
 
 
 @njit(cache=True)
@@ -876,7 +877,7 @@ def _update_loop(dt, N0, x, v_new, omega_new, R, d):
 
 
 _update_parallel, _update_serial = _twins(_update_loop)
-_update_pass = _update_serial  # the loop a pass calls; rebound per chain by _variants
+_update_pass = _update_serial  # the loop the step loop calls; rebound per chain
 
 
 def _filter_average_loop(alpha, ptr, idx, wk, h, area, N0, R, d, d_filtered, work):

@@ -104,7 +104,7 @@ class Model:
     # hourglass penalty on the part of the pair mismatch along the directors: "membrane" (as
     # stiff as the in-plane part), "bending" (scaled by t^2 / 12 r^2) or "director" (replaced by
     # the chord's mismatch with the mean director, with the shear rigidity); kernels.
-    # _hourglass_loop; model_from_arrays resolves its "auto"
+    # _hourglass_chunk; model_from_arrays resolves its "auto"
     hourglass_normal: str = "membrane"
 
     @property
@@ -549,6 +549,7 @@ def _solve_matrix_free(C, w, target):
         wj = np.repeat(w[j0:j1], np.diff(C.indptr[j0:j1 + 1]))
         diag += np.bincount(C.indices[p0:p1], C.data[p0:p1] ** 2 * wj, minlength=m)
         del wj
+
     def apply(v):  # S v = C (w * C^T v), the product scaled in place (one 2 npv temporary)
         u = Ct @ v
         u *= w

@@ -759,7 +759,7 @@ def _indices_buffer(m, indptr, itype) -> np.ndarray:
 
 def _shear_ratio(m) -> float:
     """kappa G / (E / (1 - nu^2)): the director chord term's rigidity over the membrane one
-    (as kernels._hourglass_loop forms it)."""
+    (as kernels._hourglass_chunk forms it)."""
     return shear_to_membrane_rigidity(m.material.shear_factor, m.material.nu)
 
 
