@@ -81,6 +81,7 @@ GRIDS = {50: (10, 5), 250: (25, 10), 2500: (50, 50), 25000: (250, 100), 250000: 
 MEMORY_FROM = 2500  # smallest size whose peak memory is measured (below, noise dominates)
 BYTES_PER_PARTICLE_GUESS = 4000  # for the check that a size fits in the available memory
 TARGET_BYTES_PER_PARTICLE = 1500  # peak memory target of an explicit run
+START_BLOCK = 4096  # particles per block of the initial velocity (build)
 SPACING = 2.0  # mm
 THICKNESS = 1.0  # mm
 
@@ -122,11 +123,15 @@ def build(n: int, threads: int, shape: str = "plate", global_estimate: bool = Fa
     # start in motion everywhere (a smooth bending velocity and a small seeded random part), so
     # that the timed steps see a developed state: no particles at rest, no subnormal numbers
     # while a wave front spreads from the loaded edge, mixed signs in the viscosity test
-    s = np.arange(model.n) % n_first / (n_first - 1)  # 0 at the clamped edge, 1 at the loaded
+    # (formed block by block: the peak-memory child measures a run's set-up, which has no such
+    # temporaries; the same numbers as on all particles at once, the random stream included)
     rng = np.random.default_rng(12345)
     v = solver.state.v
-    v[:] = 100.0 * (s ** 2)[:, None] * model.normals  # bending velocity, along the normals
-    v += 1.0 * rng.standard_normal(v.shape)
+    for a0 in range(0, model.n, START_BLOCK):
+        a1 = min(model.n, a0 + START_BLOCK)
+        s = np.arange(a0, a1) % n_first / (n_first - 1)  # 0 at the clamped edge, 1 at the loaded
+        v[a0:a1] = 100.0 * (s ** 2)[:, None] * model.normals[a0:a1]  # bending, along the normals
+        v[a0:a1] += 1.0 * rng.standard_normal((a1 - a0, 3))
     v[clamped] = 0.0
     release_freed_memory()  # the temporaries of this start, which a run does not make
     return solver
