@@ -768,7 +768,6 @@ class ExplicitSolver:
         self.ws = Workspace.allocate(model.n, outputs=False, supported=supported)
         limit = None
         self._limit_ratio = 1.0  # global limit / (2 / omega_max): the damping's share
-        release_freed_memory()  # the set-up's freed heap, before the estimate's vectors
         found = global_limit(self.mech, settings, self.ws) if global_estimate else None
         if found is not None:
             limit_dt, xi, omega, mode = found
