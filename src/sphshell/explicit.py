@@ -57,7 +57,7 @@ import numpy as np
 from . import kernels
 from .boundary import BoundaryArrays, compile_boundary
 from .material import membrane_stiffness
-from .model import Model, release_freed_memory, symmetric_tensors
+from .model import Model, release_freed_memory
 from .neighbours import PARALLEL_FROM
 
 ENERGY_NAMES = ("internal", "hourglass", "kinetic", "external_work", "viscous_dissipation",
@@ -188,11 +188,23 @@ class Workspace:
 
 def membrane_strains(grad_x: np.ndarray, model: Model) -> np.ndarray:
     """(n, 3) local membrane strains eps11 eps22 eps12 from grad x, for workspaces without
-    strains: Eq. (17) E_ab = 1/2 (a_a . a_b - A_a . A_b), then Eq. (18) K^T E K."""
-    E = 0.5 * (np.einsum("nka,nkb->nab", grad_x, grad_x) - symmetric_tensors(model.metric_ref))
+    strains: Eq. (17) E_ab = 1/2 (a_a . a_b - A_a . A_b), then Eq. (18) K^T E K.
+
+    Written component by component (2 x 2 tensors; the divergence check calls it at every
+    output): the three-operand einsum took 0.6 ms for 1 807 particles, 8 % of the 13 x 139
+    arch's explicit run."""
+    a1, a2 = grad_x[:, :, 0], grad_x[:, :, 1]
+    m = model.metric_ref
+    e11 = 0.5 * (np.einsum("nk,nk->n", a1, a1) - m[:, 0])  # Eq. (17)
+    e22 = 0.5 * (np.einsum("nk,nk->n", a2, a2) - m[:, 1])
+    e12 = 0.5 * (np.einsum("nk,nk->n", a1, a2) - m[:, 2])
     K = model.to_local
-    loc = np.einsum("nai,nab,nbj->nij", K, E, K)
-    return np.stack([loc[:, 0, 0], loc[:, 1, 1], loc[:, 0, 1]], axis=1)
+    k11, k12, k21, k22 = K[:, 0, 0], K[:, 0, 1], K[:, 1, 0], K[:, 1, 1]
+    out = np.empty((len(grad_x), 3))  # Eq. (18): (K^T E K)_ij = K_ai E_ab K_bj
+    out[:, 0] = k11 * k11 * e11 + 2.0 * k11 * k21 * e12 + k21 * k21 * e22
+    out[:, 1] = k12 * k12 * e11 + 2.0 * k12 * k22 * e12 + k22 * k22 * e22
+    out[:, 2] = k11 * k12 * e11 + (k11 * k22 + k21 * k12) * e12 + k21 * k22 * e22
+    return out
 
 
 RECHECK_STEPS = 5000  # steps between re-checks of the global time-step estimate
