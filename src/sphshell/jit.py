@@ -3,7 +3,8 @@
 Numba compiles a function on its first call and keeps the machine code in an on-disk cache
 (``cache=True``), so only the first run after an install or an upgrade compiles. That run
 compiles the internal-force pass and the step loop with its parts (a few seconds each: 2.4 s
-and 3.6 s on a Zen 5, 7 s and 8 s on a Zen 3; README, Performance): numba holds a global lock while it compiles, so threads cannot share the work.
+and 3.6 s on a Zen 5, 7 s and 8 s on a Zen 3; README, Performance): numba holds a global
+lock while it compiles, so threads cannot share the work.
 :func:`precompile_explicit` splits it between two processes when the cache is cold:
 
 1. a helper process compiles the internal-force pass of the requested variant (serial or

@@ -44,9 +44,9 @@ Performance notes. Each per-particle loop exists twice from the same code: with
 that calls the loops (``advance``, ``hourglass_and_viscosity``; :func:`_variants`). Calls are
 kept one level deep where they can be: the force pass's three phases are prange loops of one
 function, the step loop calls the per-particle loops themselves, and the single-pass entry
-points are the loops (hourglass_and_viscosity excepted: it zeroes and then runs the two
-colours) (numba links each callee's code into every caller's module, which
-optimises and compiles it again, so each level was one more copy to compile). The
+points are the loops, hourglass_and_viscosity excepted (it zeroes and then runs the two
+colours). numba links each callee's code into every caller's module, which optimises and
+compiles it again, so each level was one more copy to compile. The
 step loop receives the force pass of its chain as a first-class function rather than linking
 it in (:func:`advance_entry`), so that the two compile independently. The
 Python entry points run the serial chain when numba runs on one thread: no parallel region is
