@@ -132,12 +132,13 @@ def test_band_count_gives_bands_of_enough_chunks():
 
 
 @pytest.mark.parametrize("threads", [1, 2])
-@pytest.mark.parametrize("nx, ny", [(10, 500), (12, 30)])
+@pytest.mark.parametrize("nx, ny", [(10, 500), (12, 30), (10, 2100)])
 def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads):
     """The fused pass (bands of chunks, each chunk's passes 1-3 staggered, the band edges
     after) gives the forces of strains_and_resultants, hourglass_and_viscosity and
-    gather_forces run in sequence over the whole model: a 10 x 500 plate (several bands) and a
-    12 x 30 one (fewer than 2 BAND_MIN_CHUNKS chunks: one band), in a deformed, moving state."""
+    gather_forces run in sequence over the whole model: a 10 x 500 plate (several bands), a
+    12 x 30 one (fewer than 2 BAND_MIN_CHUNKS chunks: one band) and a 10 x 2 100 one (above
+    PREFETCH_FROM: the gathers prefetch), in a deformed, moving state."""
     import numba
 
     from sphshell.explicit import Mechanics, Workspace, force_call_arguments, internal_forces
@@ -147,7 +148,8 @@ def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads)
     m = model_from_geometry(rectangular_plate(2.0 * (nx - 1), 2.0 * (ny - 1), nx, ny), 0.5,
                             ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
     nc = len(m.neighbours.chunks) - 1
-    assert (kernels.band_count(nc) >= 4) == (ny == 500)
+    assert (kernels.band_count(nc) >= 4) == (ny >= 500)
+    assert (m.n >= kernels.PREFETCH_FROM) == (ny == 2100)
     mech = Mechanics(m, np.ones(m.n), np.ones(m.n), 0.1, 1.0)
     rng = np.random.default_rng(11)
     u = rng.standard_normal((m.n, 3))

@@ -90,7 +90,10 @@ import types
 
 import numba
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types as nbtypes
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from .kernel import SIGMA_2D, cubic_spline
 from .kinematics import (bending_strain, membrane_strain, shear_strain, to_contravariant_tensor,
@@ -112,6 +115,13 @@ BLOCK = 256  # particles per iteration of the per-particle prange loops of the p
 BAND_MIN_CHUNKS = 4
 BAND_CHUNKS = 8
 MAX_BANDS = 64
+# from this many particles the gathers of pass 3 prefetch the reverse-pair weights G_cb of the
+# particle PREFETCH_AHEAD ahead (_gather_range): scattered reads, which the hardware does not
+# predict, of models that no longer fit the last-level cache (this machine: plates of 250 000
+# and 10^6 particles 4-6 % faster on one thread; 25 000 unchanged; 2 500, in the cache, 6 %
+# slower, hence the threshold)
+PREFETCH_FROM = 20_000
+PREFETCH_AHEAD = 4
 
 
 def _twins(loop):
@@ -165,6 +175,27 @@ def _by_threads(pair, name, doc):
 # --------------------------------------------------------------------------------------------
 # internal forces
 # --------------------------------------------------------------------------------------------
+@intrinsic
+def _prefetch(typingctx, arr, index):
+    """Hint that arr's element at flat position ``index`` will be read soon (LLVM's
+    llvm.prefetch: read, high locality, data cache). A hint only: it changes no result and
+    does not fault on any address."""
+    if not isinstance(arr, nbtypes.Array) or not isinstance(index, nbtypes.Integer):
+        return None
+
+    def codegen(context, builder, signature, args):
+        data = context.make_array(signature.args[0])(context, builder, args[0]).data
+        address = builder.gep(data, [args[1]])
+        i32 = ir.IntType(32)
+        hint = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [address.type, i32, i32, i32]),
+            "llvm.prefetch.p0")
+        builder.call(hint, [address, ir.Constant(i32, 0), ir.Constant(i32, 3),
+                            ir.Constant(i32, 1)])
+        return context.get_dummy_value()
+    return nbtypes.void(arr, index), codegen
+
+
 @njit(cache=True)
 def _store_gradient(out, a, g1x, g1y, g1z, g2x, g2y, g2z):
     """out[a] = [g_1 g_2] (3 x 2): a gradient of Eq. (4), columns along the reference axes."""
@@ -556,7 +587,13 @@ hourglass_and_viscosity = _by_threads(_hourglass_and_viscosity, "hourglass_and_v
 @njit(cache=True, nogil=True, fastmath=FP_FLAGS)
 def _gather_range(lo, hi, d, ptr, idx, rev, G, gsum, P, Q, S, f_cons, tau):
     """Pass 3 on the particles lo <= b < hi (:func:`gather_forces`)."""
+    n = d.shape[0]
+    prefetch = n >= PREFETCH_FROM
     for b in range(lo, hi):
+        ahead = b + PREFETCH_AHEAD
+        if prefetch and ahead < n:  # the G_cb that the particle ahead will read (PREFETCH_FROM)
+            for p in range(_U(ptr[ahead]), _U(ptr[ahead + 1])):
+                _prefetch(G, _U(rev[p]) * _U(2))
         g0 = -(P[b, 0, 0] * gsum[b, 0] + P[b, 0, 1] * gsum[b, 1])
         g1 = -(P[b, 1, 0] * gsum[b, 0] + P[b, 1, 1] * gsum[b, 1])
         g2 = -(P[b, 2, 0] * gsum[b, 0] + P[b, 2, 1] * gsum[b, 1])
