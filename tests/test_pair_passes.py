@@ -179,3 +179,41 @@ def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads)
         scale = np.max(np.abs(want))
         assert scale > 0.0, name
         assert np.max(np.abs(got - want)) < 1e-12 * scale, name
+
+
+def test_gathers_of_a_large_model_match_their_numpy_form():
+    """Above PREFETCH_FROM the gathers (pass 3) prefetch the reverse-pair weights (a hint, which
+    the compiled code must contain): their forces and moments equal a NumPy evaluation of
+    Eqs. (21) and (23) over the pairs, f_b = -sum_c P_c G_cb + P_b sum_c G_bc added to f_cons and
+    m_b = -d_b x (S_b - Q_b sum_c G_bc + sum_c Q_c G_cb), on random stresses."""
+    import numba
+
+    from sphshell.geometry import rectangular_plate
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_geometry
+    m = model_from_geometry(rectangular_plate(2.0 * 9, 2.0 * 2099, 10, 2100), 0.5,
+                            ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
+    assert m.n >= kernels.PREFETCH_FROM
+    nb = m.neighbours
+    rng = np.random.default_rng(5)
+    n = m.n
+    d = m.normals + 0.1 * rng.standard_normal((n, 3))
+    P, Q = rng.standard_normal((n, 3, 2)), rng.standard_normal((n, 3, 2))
+    S = rng.standard_normal((n, 3))
+    G, gsum = m.grad_weights, m.grad_weight_sums
+    f0 = rng.standard_normal((n, 3))
+    f_cons, tau = f0.copy(), np.zeros((n, 3))
+    kernels.gather_forces(d, nb.ptr, nb.idx, nb.rev, G, gsum, P, Q, S, f_cons, tau)
+    b, c = nb.owner, nb.idx.astype(np.int64)
+    Gcb = G[nb.rev]
+    g = -np.einsum("nij,nj->ni", P, gsum)
+    h = S - np.einsum("nij,nj->ni", Q, gsum)
+    np.add.at(g, b, np.einsum("pij,pj->pi", P[c], Gcb))
+    np.add.at(h, b, np.einsum("pij,pj->pi", Q[c], Gcb))
+    for got, want in ((f_cons, f0 - g), (tau, -np.cross(d, h))):
+        assert np.max(np.abs(got - want)) < 1e-12 * np.max(np.abs(want))
+    # the hint in the compiled code: a fresh, uncached compilation (numba does not keep the
+    # LLVM IR of code loaded from its cache)
+    fresh = numba.njit(kernels._gather_range.py_func)
+    fresh(0, 0, d, nb.ptr, nb.idx, nb.rev, G, gsum, P, Q, S, f_cons, tau)
+    assert "llvm.prefetch" in fresh.inspect_llvm(fresh.signatures[0])

@@ -57,9 +57,9 @@ state does not depend on the thread count (tested bit for bit); the energy sums 
 reductions, whose order (hence last bits) does, and with them the kinetic-damping restarts of
 dynamic relaxation, which compare two kinetic energies. Pair and neighbour indices are
 converted to unsigned integers before they index an array, so that numba emits no
-negative-index wraparound code in the inner loops. In models beyond the last-level cache
-the gathers prefetch the reverse-pair weights G_cb of a particle a few places ahead
-(PREFETCH_FROM, :func:`_prefetch`): reads scattered over the neighbours' lists, which the
+negative-index wraparound code in the inner loops. In large models (PREFETCH_FROM, set from
+this machine's last-level cache) the gathers prefetch the reverse-pair weights G_cb of a
+particle a few places ahead (:func:`_prefetch`): reads scattered over the neighbours' lists, which the
 hardware prefetchers do not predict, while the passes' sequential streams they do (prefetching
 those too made the step slower). In the hourglass pass the factors 2 and 1/2
 of the force and the energy are applied once per particle instead of once per pair (scaling by
@@ -181,10 +181,11 @@ def _by_threads(pair, name, doc):
 # --------------------------------------------------------------------------------------------
 @intrinsic
 def _prefetch(typingctx, arr, index):
-    """Hint that arr's element at flat position ``index`` will be read soon (LLVM's
-    llvm.prefetch: read, high locality, data cache). A hint only: it changes no result and
-    does not fault on any address."""
-    if not isinstance(arr, nbtypes.Array) or not isinstance(index, nbtypes.Integer):
+    """Hint that element ``index`` of the C-contiguous arr (flat position) will be read soon
+    (LLVM's llvm.prefetch: read, high locality, data cache). A hint only: it changes no result
+    and does not fault on any address (compiles with numba 0.59 / LLVM 14 to 0.68 / LLVM 22)."""
+    if (not isinstance(arr, nbtypes.Array) or arr.layout != "C"
+            or not isinstance(index, nbtypes.Integer)):
         return None
 
     def codegen(context, builder, signature, args):
