@@ -131,6 +131,15 @@ def test_band_count_gives_bands_of_enough_chunks():
             assert nb == kernels.MAX_BANDS or nc < 2 * nb * kernels.BAND_CHUNKS
 
 
+def _steel_plate(nx, ny):
+    """A 0.5 mm steel plate of nx x ny particles 2 mm apart."""
+    from sphshell.geometry import rectangular_plate
+    from sphshell.material import ElasticMaterial
+    from sphshell.model import model_from_geometry
+    return model_from_geometry(rectangular_plate(2.0 * (nx - 1), 2.0 * (ny - 1), nx, ny), 0.5,
+                               ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
+
+
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("nx, ny", [(10, 500), (12, 30), (10, 2100)])
 def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads):
@@ -142,11 +151,7 @@ def test_fused_force_pass_equals_the_passes_one_after_the_other(nx, ny, threads)
     import numba
 
     from sphshell.explicit import Mechanics, Workspace, force_call_arguments, internal_forces
-    from sphshell.geometry import rectangular_plate
-    from sphshell.material import ElasticMaterial
-    from sphshell.model import model_from_geometry
-    m = model_from_geometry(rectangular_plate(2.0 * (nx - 1), 2.0 * (ny - 1), nx, ny), 0.5,
-                            ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
+    m = _steel_plate(nx, ny)
     nc = len(m.neighbours.chunks) - 1
     assert (kernels.band_count(nc) >= 4) == (ny >= 500)
     assert (m.n >= kernels.PREFETCH_FROM) == (ny == 2100)
@@ -187,12 +192,7 @@ def test_gathers_of_a_large_model_match_their_numpy_form():
     Eqs. (21) and (23) over the pairs, f_b = -sum_c P_c G_cb + P_b sum_c G_bc added to f_cons and
     m_b = -d_b x (S_b - Q_b sum_c G_bc + sum_c Q_c G_cb), on random stresses."""
     import numba
-
-    from sphshell.geometry import rectangular_plate
-    from sphshell.material import ElasticMaterial
-    from sphshell.model import model_from_geometry
-    m = model_from_geometry(rectangular_plate(2.0 * 9, 2.0 * 2099, 10, 2100), 0.5,
-                            ElasticMaterial(E=210000.0, nu=0.3, rho=7.85e-9))
+    m = _steel_plate(10, 2100)
     assert m.n >= kernels.PREFETCH_FROM
     nb = m.neighbours
     rng = np.random.default_rng(5)

@@ -59,9 +59,10 @@ dynamic relaxation, which compare two kinetic energies. Pair and neighbour indic
 converted to unsigned integers before they index an array, so that numba emits no
 negative-index wraparound code in the inner loops. In large models (PREFETCH_FROM, set from
 this machine's last-level cache) the gathers prefetch the reverse-pair weights G_cb of a
-particle a few places ahead (:func:`_prefetch`): reads scattered over the neighbours' lists, which the
-hardware prefetchers do not predict, while the passes' sequential streams they do (prefetching
-those too made the step slower). In the hourglass pass the factors 2 and 1/2
+particle a few places ahead (:func:`_prefetch`): reads scattered over the neighbours' lists,
+which the hardware prefetchers do not predict, while they do predict the passes' sequential
+streams (prefetching those too made the step slower). In the hourglass pass the factors 2
+and 1/2
 of the force and the energy are applied once per particle instead of once per pair (scaling by
 a power of two is exact, so the sums are unchanged), and the viscosity tests the sign of the
 approach velocity before it takes a square root. The rotation updates (Rodrigues' formula, the
