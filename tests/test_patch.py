@@ -215,3 +215,65 @@ def test_matrix_free_correction_gives_up_early_on_a_nearly_flat_curved_set(monke
     monkeypatch.setattr(model, "MATRIX_FREE_ROWS", 0)
     factorised = model_from_geometry(g, 1.0, STEEL)
     assert np.array_equal(free.grad_weights, factorised.grad_weights)
+
+
+@pytest.mark.parametrize("quadratic", [False, True])
+def test_the_compiled_constraint_operator_is_the_integration_constraint(quadratic):
+    """The correction's constraint matrix C is never stored on the matrix-free path: compiled
+    passes form its columns (sphshell.kernels.constraint_pass, constraint_product). Checked
+    against the constraint itself, formed independently in NumPy for a random weight change
+    dG on an irregular patch (some particles with quadratic monomials): C dG gives, row by row,
+    sum_b dG_ab m_ab / spacing_a (m: the tangent coordinates, and their quadratic monomials over
+    h_a) and the tangent components of the change of R_b = sum_a A_a G_ab - A_b sum_c G_bc,
+    over A_b; and the operator's product, diagonal and update against the assembled C."""
+    from sphshell.model import _ConstraintOperator
+
+    m = model_from_geometry(_patch(True), 1.0, STEEL, integration_correction=False)
+    rng = np.random.default_rng(11)
+    n, nb, X, F = m.n, m.neighbours, m.positions, m.frames[:, :2]
+    need = np.sort(rng.choice(n, n // 2, replace=False))
+    quad = rng.random(n) < 0.5 if quadratic else None
+    op = _ConstraintOperator(need, nb, X, F, m.areas, m.h, m.spacing, quad)
+    C = op.matrix()
+    pairs = np.concatenate([np.arange(nb.ptr[a], nb.ptr[a + 1]) for a in need])
+    a, b = nb.owner[pairs], nb.idx[pairs]
+    assert C.shape == (len(op.used), 2 * len(pairs))
+    dG = rng.standard_normal((len(pairs), 2))
+    # the constraint rows of dG, in NumPy, in the full numbering of op.used
+    nm, base = op.nm, op.base
+    expect = np.zeros(base + 2 * n)
+    xi = np.einsum("pik,pk->pi", F[a], X[b] - X[a])
+    mono = [xi[:, 0], xi[:, 1], xi[:, 0] ** 2 / m.h[a], xi[:, 0] * xi[:, 1] / m.h[a],
+            xi[:, 1] ** 2 / m.h[a]]
+    has = np.zeros(n, bool) if quad is None else quad
+    for i in range(2):
+        for k in range(nm):
+            keep = slice(None) if k < 2 else has[a]
+            np.add.at(expect, ((2 * a + i) * nm + k)[keep],
+                      (dG[:, i] * mono[k] / m.spacing[a])[keep])
+    g3 = dG[:, :1] * F[a, 0] + dG[:, 1:] * F[a, 1]  # the 3-D weight change of each pair
+    dR = np.zeros((n, 3))
+    np.add.at(dR, b, m.areas[a, None] * g3)
+    np.add.at(dR, a, -m.areas[a, None] * g3)
+    for k in range(2):
+        expect[base + 2 * np.arange(n) + k] = np.einsum("nk,nk->n", F[:, k], dR) / m.areas
+    occurs = np.zeros(base + 2 * n, bool)
+    occurs[op.used] = True
+    assert not np.any(expect[~occurs])  # no row outside the ones found to occur
+    got = C @ dG.ravel()
+    assert np.max(np.abs(got - expect[op.used])) < 1e-13 * np.max(np.abs(expect))
+    # the matrix-free operator against the assembled matrix
+    w = op.weights()
+    v = rng.standard_normal(len(op.used))
+    ref = C @ (w * (C.T @ v))
+    assert np.max(np.abs(op.product(v) - ref)) < 1e-13 * np.max(np.abs(ref))
+    diag = C.multiply(C) @ w
+    assert np.max(np.abs(op.diagonal() - diag)) < 1e-13 * np.max(diag)
+    G = rng.standard_normal((len(nb.idx), 2))
+    G_new = G.copy()
+    op.add_change(G_new, v)
+    change = np.zeros_like(G)
+    change[pairs] = (w * (C.T @ v)).reshape(-1, 2)
+    assert np.max(np.abs(G_new - G - change)) < 1e-13 * np.max(np.abs(change))
+    assert np.array_equal(w[::2], w[1::2])  # one metric W_ab A_b per pair
+    assert np.allclose(w[::2], m.pair_kernel[pairs] * m.areas[b], rtol=1e-14, atol=0.0)

@@ -14,7 +14,8 @@ lock while it compiles, so threads cannot share the work.
    that the model's set-up runs beside it;
 2. meanwhile this process compiles its share of the force pass first (the gather of a chunk
    range, :func:`compile_force_share`, which the helper finds in the cache when it gets
-   there), then the parts of the step loop (velocity update, constraints, energy pass,
+   there; not where the model's set-up has just compiled the integration correction's
+   constraint pass here, about 1 s: the helper then compiles it), then the parts of the step loop (velocity update, constraints, energy pass,
    configuration update, normal filter) by calling them on the same tiny model with the
    argument types the step loop passes, then the step loop itself, which takes the force pass
    as a first-class function and so is compiled without it (:func:`sphshell.kernels.
@@ -60,6 +61,15 @@ def cache_is_cold(dispatcher) -> bool:
         return False
 
 
+def compiled_here(dispatcher) -> bool:
+    """True if this process compiled the dispatcher (a cache miss), rather than loading it
+    from the on-disk cache or not calling it; False if numba does not say."""
+    try:
+        return sum(dispatcher.stats.cache_misses.values()) > 0
+    except Exception:  # noqa: BLE001 - numba internals changed: as if not compiled here
+        return False
+
+
 def _variant(threads: int) -> int:
     """Index of the member of a (parallel, serial) kernel pair that ``threads`` runs."""
     return 1 if threads == 1 else 0
@@ -69,8 +79,10 @@ def _tiny_problem():
     """A 5 x 3 plate with a support, a prescribed displacement and a load: arrays of the same
     types as any explicit run's (the kernels are compiled for types, not sizes)."""
     g = rectangular_plate(4.0, 2.0, 5, 3)
+    # without the integration correction, whose compiled passes (sphshell.kernels.
+    # constraint_pass) the run's own model set-up compiles: not on the helper's path
     model = model_from_geometry(g, 0.1, ElasticMaterial(E=1000.0, nu=0.3, rho=1e-6),
-                                source="compilation model")
+                                source="compilation model", integration_correction=False)
     conditions = [Support(g.sets["x0"], ("clamped",)),
                   PrescribedDisplacement(g.sets["x1"], {"ux": -0.01}, ramp(1.0)),
                   Force(g.sets["x1"], (0.0, 0.0, 1e-3), ramp(1.0))]
@@ -218,7 +230,10 @@ def precompile_explicit(threads: int) -> bool:
     mech = Mechanics(model, model.mass, model.rotary_inertia, 0.05, 1.0)
     state = State.reference(model)
     ws = Workspace.allocate(model.n, outputs=False)
-    compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws))
+    if not compiled_here(kernels.constraint_pass):
+        # (the model's set-up compiled the integration correction's pass here, about 1 s: the
+        # helper, which then has less to do than this process, compiles the whole force pass)
+        compile_force_share(force_call_arguments(mech, state.x, state.v, state.d, ws))
     compile_step_parts(mech, boundary, state, ws, threads)
     # the step loop, which takes the force pass as a first-class function: compiled without
     # it, so with no wait for the helper's force pass (kernels.advance_entry)

@@ -1313,3 +1313,158 @@ def add_generalized_forces(f_cons, tau, d, R, t1, coef, out):
         e00, e01, e02, e10, e11, e12 = _axes_entries(a, d, R, t1)
         out[a, 3] += coef * (tau[a, 0] * e00 + tau[a, 1] * e01 + tau[a, 2] * e02)
         out[a, 4] += coef * (tau[a, 0] * e10 + tau[a, 1] * e11 + tau[a, 2] * e12)
+
+
+# the integration correction's constraint operator (set-up: sphshell.model.
+# integration_consistent_weights): what constraint_pass computes
+CONSTRAINT_ROWS = 0  # out[r] = 1 for the rows that occur (full numbering)
+CONSTRAINT_WEIGHTS = 1  # out[j] = W_j, the metric of column j
+CONSTRAINT_ASSEMBLE = 2  # out, indices: the entries of C column by column (CSC data, indices)
+CONSTRAINT_DIAGONAL = 3  # out = diag(C W C^T)
+CONSTRAINT_PRODUCT = 4  # out = C W C^T v
+CONSTRAINT_UPDATE = 5  # G[p, i] += W_j (C^T v)_j: the weight change of each active pair
+
+
+@njit(cache=True, error_model="numpy")
+def constraint_pass(mode, need, ptr, idx, X, frames, areas, h, scale, quadratic, nm, base,
+                    compact, v, out, indices, G):
+    """The integration correction's constraint matrix C, formed column by column and never
+    stored unless assembled (sphshell.model.integration_consistent_weights). One column per
+    weight change dG_ab along t_i (i = 1, 2) of each pair of the particles ``need``, in that
+    order (column j = 2 q + i for the q-th active pair), with the entries, in this order, of
+    its reproduction rows (a, i, m), sum_b dG_ab m_ab = 0 for the tangent coordinates
+    xi = [t1 t2]_a (X_b - X_a) and, where a has quadratic weights, their monomials xi_1^2,
+    xi_1 xi_2, xi_2^2 over h_a, each over the spacing of a; of its integration rows (b, k),
+    A_a t_k(b) . t_i(a) / A_b; and of (a, i), -1 (the tangent components of
+    R_b = sum_a A_a G_ab - A_b sum_c G_bc, over A_b). Full row numbers: (a, i, m) is
+    (2 a + i) nm + m, (b, k) is base + 2 b + k; ``compact`` maps them to C's rows.
+    W = diag(W_ab A_b) is the metric of the smallest change (the same for both columns of a
+    pair; W_ab the reference kernel, Eq. 2).
+
+    The modes (CONSTRAINT_*): ROWS, out[r] = 1 for every full row number r that occurs
+    (compact unused); WEIGHTS, out[j] = W_j; ASSEMBLE, out[e] and indices[e] the value and
+    compact row of C's e-th entry, column by column (CSC data and indices); DIAGONAL,
+    out = diag(C W C^T); PRODUCT, out = C W C^T v (the operator of the correction's conjugate
+    gradients); UPDATE, G[p, i] += W_j (C^T v)_j, the smallest change dG = W C^T lambda added
+    to the weights (out unused). The values of v at a particle's own rows are read once and
+    its rows' sums accumulated over its pairs, so that a pair reads and adds to its
+    neighbour's two integration rows only (the product on the 50 x 50 plate, 31 640 columns:
+    0.17 ms; 0.49 ms with each column's entries listed and looked up). Serial: a column adds
+    to rows of both a and its neighbour b. One function for all modes: a cold start compiles
+    it once."""
+    full = mode == CONSTRAINT_ROWS  # rows in the full numbering (compact not yet formed)
+    rows_a = np.empty(12, np.int64)  # a's rows: reproduction (i, m) at 5 i + m, (a, i) at 10 + i
+    va = np.zeros(12)  # v at a's rows (PRODUCT, UPDATE)
+    acc = np.empty(12)  # the sums of a's rows (DIAGONAL, PRODUCT)
+    mono = np.zeros(5)  # the reproduction entries of the pair (the same in both columns)
+    if mode == CONSTRAINT_DIAGONAL or mode == CONSTRAINT_PRODUCT:
+        out[:] = 0.0
+    q = 0  # active pair
+    e0 = 0  # first entry of the pair's columns (ASSEMBLE)
+    reads = mode == CONSTRAINT_PRODUCT or mode == CONSTRAINT_UPDATE
+    for a in need:
+        ha = h[a]
+        inv_sa = 1.0 / scale[a]
+        Aa = areas[a]
+        nr = nm if quadratic[a] else 2  # reproduction rows of a per tangent direction
+        for i in range(2):
+            for m in range(nr):
+                r = (a * 2 + i) * nm + m
+                rows_a[5 * i + m] = r if full else compact[r]
+            r = base + 2 * a + i
+            rows_a[10 + i] = r if full else compact[r]
+        if full:
+            for i in range(2):
+                for m in range(nr):
+                    out[rows_a[5 * i + m]] = 1.0
+                out[rows_a[10 + i]] = 1.0
+        if reads:
+            for i in range(2):
+                for m in range(nr):
+                    va[5 * i + m] = v[rows_a[5 * i + m]]
+                va[10 + i] = v[rows_a[10 + i]]
+        acc[:] = 0.0
+        t00, t01, t02 = frames[a, 0, 0], frames[a, 0, 1], frames[a, 0, 2]
+        t10, t11, t12 = frames[a, 1, 0], frames[a, 1, 1], frames[a, 1, 2]
+        for p in range(ptr[a], ptr[a + 1]):
+            b = idx[p]
+            rb0 = base + 2 * b
+            rb1 = rb0 + 1
+            if full:
+                out[rb0] = 1.0
+                out[rb1] = 1.0
+                q += 1
+                continue
+            rb0 = compact[rb0]
+            rb1 = compact[rb1]
+            dX0 = X[b, 0] - X[a, 0]
+            dX1 = X[b, 1] - X[a, 1]
+            dX2 = X[b, 2] - X[a, 2]
+            w = cubic_spline(math.sqrt(dX0 * dX0 + dX1 * dX1 + dX2 * dX2),
+                             0.5 * (ha + h[b])) * areas[b]  # W_ab A_b (reference, Eq. 2)
+            if mode == CONSTRAINT_WEIGHTS:
+                out[2 * q] = w
+                out[2 * q + 1] = w
+                q += 1
+                continue
+            xi0 = t00 * dX0 + t01 * dX1 + t02 * dX2
+            xi1 = t10 * dX0 + t11 * dX1 + t12 * dX2
+            mono[0] = xi0 * inv_sa
+            mono[1] = xi1 * inv_sa
+            if nr > 2:
+                mono[2] = xi0 * xi0 / ha * inv_sa
+                mono[3] = xi0 * xi1 / ha * inv_sa
+                mono[4] = xi1 * xi1 / ha * inv_sa
+            # integration entries (b, k) of column i, c_ik = A_a t_k(b) . t_i(a) / A_b
+            ratio = Aa / areas[b]
+            c00 = ratio * (frames[b, 0, 0] * t00 + frames[b, 0, 1] * t01 + frames[b, 0, 2] * t02)
+            c01 = ratio * (frames[b, 1, 0] * t00 + frames[b, 1, 1] * t01 + frames[b, 1, 2] * t02)
+            c10 = ratio * (frames[b, 0, 0] * t10 + frames[b, 0, 1] * t11 + frames[b, 0, 2] * t12)
+            c11 = ratio * (frames[b, 1, 0] * t10 + frames[b, 1, 1] * t11 + frames[b, 1, 2] * t12)
+            if mode == CONSTRAINT_ASSEMBLE:
+                for i in range(2):
+                    for m in range(nr):
+                        out[e0 + m] = mono[m]
+                        indices[e0 + m] = rows_a[5 * i + m]
+                    out[e0 + nr] = c00 if i == 0 else c10
+                    indices[e0 + nr] = rb0
+                    out[e0 + nr + 1] = c01 if i == 0 else c11
+                    indices[e0 + nr + 1] = rb1
+                    out[e0 + nr + 2] = -1.0
+                    indices[e0 + nr + 2] = rows_a[10 + i]
+                    e0 += nr + 3
+            elif mode == CONSTRAINT_DIAGONAL:
+                out[rb0] += w * (c00 * c00 + c10 * c10)
+                out[rb1] += w * (c01 * c01 + c11 * c11)
+                for m in range(nr):
+                    acc[m] += w * mono[m] * mono[m]
+                    acc[5 + m] += w * mono[m] * mono[m]
+                acc[10] += w
+                acc[11] += w
+            else:
+                vb0 = v[rb0]
+                vb1 = v[rb1]
+                u0 = 0.0  # (C^T v) of the two columns, times W
+                u1 = 0.0
+                for m in range(nr):
+                    u0 += mono[m] * va[m]
+                    u1 += mono[m] * va[5 + m]
+                u0 = w * (u0 + c00 * vb0 + c01 * vb1 - va[10])
+                u1 = w * (u1 + c10 * vb0 + c11 * vb1 - va[11])
+                if mode == CONSTRAINT_UPDATE:
+                    G[p, 0] += u0
+                    G[p, 1] += u1
+                else:
+                    out[rb0] += c00 * u0 + c10 * u1
+                    out[rb1] += c01 * u0 + c11 * u1
+                    for m in range(nr):
+                        acc[m] += mono[m] * u0
+                        acc[5 + m] += mono[m] * u1
+                    acc[10] -= u0
+                    acc[11] -= u1
+            q += 1
+        if mode == CONSTRAINT_DIAGONAL or mode == CONSTRAINT_PRODUCT:
+            for i in range(2):
+                for m in range(nr):
+                    out[rows_a[5 * i + m]] += acc[5 * i + m]
+                out[rows_a[10 + i]] += acc[10 + i]

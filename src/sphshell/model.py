@@ -39,10 +39,11 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .geometry import SurfaceGeometry
+from .kernels import (CONSTRAINT_ASSEMBLE, CONSTRAINT_DIAGONAL, CONSTRAINT_PRODUCT,
+                      CONSTRAINT_ROWS, CONSTRAINT_UPDATE, CONSTRAINT_WEIGHTS, constraint_pass)
 from .kernel import cubic_spline_array, cubic_spline_derivative_array
 from .material import ElasticMaterial
-from .neighbours import (BLOCK_FRACTION, INDEX, MIN_PAIR_BLOCK, PARALLEL_FROM, NeighbourList,
-                         find_neighbours)
+from .neighbours import INDEX, PARALLEL_FROM, NeighbourList, find_neighbours
 
 DEFAULT_H_FACTOR = 1.3  # h = 1.3 x particle spacing (support radius 2.6 spacings, as SPHinXsys)
 DEFAULT_GRADIENT_ORDER = 1  # 1: Randles-Libersky (Eqs. 4-5); 2: quadratic-consistent
@@ -392,120 +393,21 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
         return G, float(np.max(np.abs(res) / scale[:, None]))
     if form is not None:
         del G  # formed again for the update: not held next to the factors
-
-    def active():
-        """(pairs, a, b, quad): the active pairs, their owners and neighbours (int32: pair and
-        particle numbers fit, as in the neighbour lists), and the owners with quadratic
-        weights. The active owners are the particles needing a correction (the others keep
-        their weights); their pairs are the whole lists ptr[a]:ptr[a+1]. Formed where needed
-        (a few index operations), not held through the factorisation: plate 250 x 100, 29 B
-        per particle (50 x 50: 91 B)."""
-        counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)
-        p = np.repeat(nb.ptr[need].astype(np.int64) - np.cumsum(counts) + counts, counts)
-        p += np.arange(len(p), dtype=np.int64)
-        p = p.astype(INDEX)
-        a = np.repeat(need.astype(INDEX), counts)
-        q = np.zeros(len(p), bool) if quadratic is None else np.asarray(quadratic, bool)[a]
-        return p, a, nb.idx[p], q
-
-    def pair_weights():
-        """(2 npv,) the metric w_p = W_ab A_b of the smallest change, twice per pair (formed
-        where needed, not held through the factorisation: 39 B per particle at 250 x 100)."""
-        _, a, b, _ = active()
-        out = np.empty(2 * len(a))
-        step = max(MIN_PAIR_BLOCK, len(a) // BLOCK_FRACTION)  # temporaries of a block's size
-        for p0 in range(0, len(a), step):
-            aa, bb = a[p0:p0 + step], b[p0:p0 + step]
-            out[2 * p0:2 * (p0 + len(aa))] = np.repeat(cubic_spline_array(
-                np.linalg.norm(X[bb] - X[aa], axis=1), 0.5 * (h[aa] + h[bb])) * areas[bb], 2)
-        return out
-
-    pairs, _, _, quad = act = active()
-    npv = len(pairs)
-    nm = 5 if quad.any() else 2  # the quadratic monomials for the owners with quadratic weights
-    del pairs, quad, act, _
-    base = 2 * nm * n
-    # the constraint matrix's row numbers as int32 where they fit (as scipy then stores them):
-    # 4 B per entry less, 10 or more entries per active pair
-    ix = INDEX if max(base + 2 * n, 2 * npv) < np.iinfo(INDEX).max else np.int64
-
-    def constraint_matrix(used=None):
-        """(C, used): the constraint rows (reproduction, integration) over the 2 npv weight
-        changes (CSC), the rows that occur numbered compactly (``used``: their full numbers,
-        found on the first call). Written column by column into C's own arrays (a column, the
-        change of one weight, has a known number of entries: its owner's nm or 2 reproduction
-        rows, two integration rows of its neighbour, one of its owner), with no assembly in
-        coordinate form; called twice (for the solution and for the update) where S is
-        factorised, so that neither C nor its assembly is held next to S's factors."""
-        a, b, quad = active()[1:]
-        a_, b_ = a.astype(ix), b.astype(ix)  # (copies only where ix is int64)
-        dX = X[b] - X[a]
-        xi = np.stack([np.einsum("pk,pk->p", t1[a], dX), np.einsum("pk,pk->p", t2[a], dX)],
-                      axis=1)
-        del dX
-        mono = [xi[:, 0], xi[:, 1]]
-        if nm > 2:
-            mono += [xi[:, 0] ** 2 / h[a], xi[:, 0] * xi[:, 1] / h[a], xi[:, 1] ** 2 / h[a]]
-        per = np.where(quad, nm, 2) + 3  # entries of each of the pair's two columns
-        nnz = 2 * int(per.sum())
-        jx = INDEX if nnz < np.iinfo(INDEX).max and ix is INDEX else np.int64
-        indptr = np.zeros(2 * npv + 1, jx)
-        np.cumsum(np.repeat(per, 2), out=indptr[1:])
-        del per
-        indices = np.empty(nnz, jx)
-        data = np.empty(nnz)
-        for i in range(2):  # column 2 col + i: the pair's weight along t_i
-            at = indptr[i:-1:2].astype(np.int64)  # the next free entry of each column
-            for m, v in enumerate(mono):  # reproduction rows (a, i, m), scaled by 1 / spacing_a
-                keep = slice(None) if m < 2 else quad
-                indices[at[keep]] = ((a_ * 2 + i) * nm + m)[keep]
-                data[at[keep]] = (v / scale[a])[keep]
-                at[keep] += 1
-            del at
-        del mono, xi
-        # a column's last three entries: integration rows (b, k) scaled by 1 / A_b, and (a, i);
-        # by blocks of pairs (the gathered tangents are temporaries of a block's size)
-        step = max(MIN_PAIR_BLOCK, npv // BLOCK_FRACTION)
-        for p0 in range(0, npv, step):
-            aa, bb = a[p0:p0 + step], b[p0:p0 + step]
-            for i, ti in enumerate((t1, t2)):
-                end = indptr[2 * p0 + i + 1:2 * (p0 + len(aa)) + 1:2].astype(np.int64)
-                for k, tk in enumerate((t1, t2)):
-                    indices[end - 3 + k] = base + 2 * b_[p0:p0 + step] + k
-                    data[end - 3 + k] = (areas[aa] * np.einsum("pk,pk->p", tk[bb], ti[aa])
-                                         / areas[bb])
-                indices[end - 1] = base + 2 * a_[p0:p0 + step] + i
-                data[end - 1] = -1.0
-        del a_, b_
-        if used is None:
-            mask = np.zeros(base + 2 * n, bool)  # the rows that occur, numbered compactly
-            mask[indices] = True
-            used = np.flatnonzero(mask)
-            del mask
-        compact = np.empty(base + 2 * n, jx)
-        compact[used] = np.arange(len(used))
-        step = max(1 << 16, nnz // BLOCK_FRACTION)  # in place, by blocks: np.take would
-        for j in range(0, nnz, step):  # make int64 and output copies of all the indices
-            indices[j:j + step] = compact[indices[j:j + step]]
-        del compact
-        C = sp.csc_matrix((data, indices, indptr), shape=(len(used), 2 * npv), copy=False)
-        return C, used
-
-    C, used = constraint_matrix()
-    target = np.zeros(len(used))
-    integ = used >= base
-    pb, kb = np.divmod(used[integ] - base, 2)
+    op = _ConstraintOperator(need, nb, X, frames, areas, h, scale, quadratic)
+    target = np.zeros(len(op.used))
+    integ = op.used >= op.base
+    pb, kb = np.divmod(op.used[integ] - op.base, 2)
     target[integ] = -res[pb, kb] / areas[pb]
     del res, integ, pb, kb  # not needed past the target (16 B per particle less)
     lam = None
-    if len(used) <= MATRIX_FREE_ROWS:
-        lam = _solve_matrix_free(C, pair_weights(), target)
+    if len(op.used) <= MATRIX_FREE_ROWS:
+        lam = _solve_matrix_free(op.product, op.diagonal(), target)
     if lam is None:
-        C = C.tocsr()  # the rows of C, for the products of S (the CSC arrays are freed)
-        S = _weighted_gram(C, pair_weights())
-        del C  # assembled again for the update, after the factors are gone (peak memory)
-        # hand C's freed assembly back before the factors allocate (they are mmap'ed and do
-        # not reuse it): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
+        C = op.matrix().tocsr()  # the rows of C, for the products of S
+        S = _weighted_gram(C, op.weights())
+        del C
+        # hand C's freed arrays back before the factors allocate (they are mmap'ed and do
+        # not reuse them): plate 250 x 100 peak 2.64 -> 2.34 kB per particle
         release_freed_memory()
         if S.shape[0] <= DIRECT_INTEGRATION_ROWS:
             eps = 1e-12 * S.diagonal().max()  # flat sets: 6 rows are dependent (consistent)
@@ -517,45 +419,102 @@ def integration_consistent_weights(positions, frames, areas, spacing, h, nb: Nei
             lam, _ = spla.cg(S, target, rtol=1e-13, atol=0.0, maxiter=5000,
                              M=sp.diags(1.0 / np.where(d > 0, d, 1.0)))
             del S
-        C, _ = constraint_matrix(used)
-    dG = C.T @ lam
-    dG *= pair_weights()  # in place: one 2 npv temporary less next to C
-    dG = dG.reshape(-1, 2)
-    del C, lam  # before the weights are formed again or copied (peak memory)
-    Gn = np.array(G, dtype=float, copy=True) if form is None else form()
-    Gn[active()[0]] += dG
-    del dG
+    Gn = np.array(G, dtype=float, copy=True) if form is None else np.ascontiguousarray(
+        form(), dtype=float)
+    op.add_change(Gn, lam)  # G + W C^T lambda, in place
     return Gn, float(np.max(np.abs(residual(Gn)) / scale[:, None]))
 
 
-def _solve_matrix_free(C, w, target):
-    """lam with C diag(w) C^T lam = target (C: CSC) by conjugate gradients on the operator,
-    with the diagonal of S = C diag(w) C^T as the preconditioner: neither S nor factors are
-    formed, so the set-up holds nothing beyond C (plate 50 x 50, NumPy allocations traced:
-    the model's set-up peak 2.80 -> 1.60 kB per particle with C assembled column by column,
-    about the solver's own 1.56; resident, SuperLU's factors included: 3.1 -> 1.9 kB).
-    The system is singular and consistent on flat sets (6 dependent rows); what the iterates
-    gain in the null space of S (that of C^T, as w > 0) does not reach dG = w C^T lam. On
-    nearly flat curved sets it is slightly inconsistent and the iterations diverge after a
-    while. None (the caller then factorises S) if they do not reach a relative residual of
-    1e-13 within MATRIX_FREE_ITERATIONS, stall or diverge (MATRIX_FREE_CHECK,
+class _ConstraintOperator:
+    """The constraint matrix C of :func:`integration_consistent_weights` and its metric W,
+    formed column by column by the compiled :func:`sphshell.kernels.constraint_pass` from the
+    positions, frames and neighbour lists whenever they are needed: nothing per pair is held
+    (the matrix-free path's set-up held C and W, 0.91 kB per particle on the 50 x 50 plate,
+    more than the rest of the model's set-up). Columns: the changes of the weights of the pairs
+    of the particles ``need`` along t1 and t2; rows (compact, :attr:`used` their full numbers
+    0 .. base + 2n): reproduction (a, i, m), nm monomials per particle and tangent direction
+    (5 where some correct particle has quadratic weights, else 2), then integration (b, k)
+    from ``base``."""
+
+    def __init__(self, need, nb: NeighbourList, X, frames, areas, h, scale, quadratic=None):
+        n = len(X)
+        quad = np.zeros(n, bool) if quadratic is None else np.ascontiguousarray(quadratic, bool)
+        self.nm = 5 if quad[need].any() else 2
+        self.base = 2 * self.nm * n
+        # compact row numbers as int32 where they fit (as scipy then stores C's indices)
+        ix = INDEX if self.base + 2 * n < np.iinfo(INDEX).max else np.int64
+        self._args = (np.ascontiguousarray(need, np.int64), nb.ptr, nb.idx,
+                      np.ascontiguousarray(X, float), np.ascontiguousarray(frames, float),
+                      np.ascontiguousarray(areas, float), np.ascontiguousarray(h, float),
+                      np.ascontiguousarray(scale, float), quad, self.nm, self.base)
+        self._counts = (nb.ptr[need + 1] - nb.ptr[need]).astype(np.int64)  # pairs of each
+        self.columns = 2 * int(self._counts.sum())
+        # entries of each column of a particle's pairs: nm or 2 reproduction rows, 3 integration
+        self._entries = np.where(quad[need], self.nm, 2) + 3
+        self._none = np.empty(0)
+        self._no_index = np.empty(0, ix)
+        self._no_G = np.empty((0, 2))
+        mark = np.zeros(self.base + 2 * n)
+        self._pass(CONSTRAINT_ROWS, self._no_index, self._none, mark)
+        self.used = np.flatnonzero(mark)  # the rows that occur
+        del mark
+        self.compact = np.zeros(self.base + 2 * n, ix)
+        self.compact[self.used] = np.arange(len(self.used))
+
+    def _pass(self, mode, compact, v, out, indices=None, G=None):
+        constraint_pass(mode, *self._args, compact, v, out,
+                        self._no_index if indices is None else indices,
+                        self._no_G if G is None else G)
+
+    def weights(self) -> np.ndarray:
+        """(columns,) the metric W of the smallest change, W_ab A_b for both columns of a pair."""
+        out = np.empty(self.columns)
+        self._pass(CONSTRAINT_WEIGHTS, self.compact, self._none, out)
+        return out
+
+    def matrix(self) -> sp.csc_matrix:
+        """C assembled (CSC, rows compact; written into its own arrays, no coordinate form)."""
+        jx = self.compact.dtype
+        indptr = np.zeros(self.columns + 1, np.int64)
+        np.cumsum(np.repeat(self._entries, 2 * self._counts), out=indptr[1:])
+        nnz = int(indptr[-1])
+        if nnz < np.iinfo(jx).max:
+            indptr = indptr.astype(jx)
+        data, indices = np.empty(nnz), np.empty(nnz, jx)
+        self._pass(CONSTRAINT_ASSEMBLE, self.compact, self._none, data, indices)
+        return sp.csc_matrix((data, indices, indptr), shape=(len(self.used), self.columns),
+                             copy=False)
+
+    def diagonal(self) -> np.ndarray:
+        """diag(C W C^T)."""
+        out = np.empty(len(self.used))
+        self._pass(CONSTRAINT_DIAGONAL, self.compact, self._none, out)
+        return out
+
+    def product(self, v) -> np.ndarray:
+        """C W C^T v."""
+        out = np.empty(len(self.used))
+        self._pass(CONSTRAINT_PRODUCT, self.compact, np.ascontiguousarray(v, float), out)
+        return out
+
+    def add_change(self, G, lam) -> None:
+        """G += W C^T lam on the active pairs' weights (G: (npairs, 2), C-contiguous)."""
+        self._pass(CONSTRAINT_UPDATE, self.compact, np.ascontiguousarray(lam, float),
+                   self._none, G=G)
+
+
+def _solve_matrix_free(product, diag, target):
+    """lam with S lam = target, S = C diag(w) C^T given by its product and its diagonal, by
+    conjugate gradients with the diagonal as the preconditioner: neither S nor factors are
+    formed, nor C (:class:`_ConstraintOperator`), so the set-up holds a few vectors of the
+    rows' length. The system is singular and consistent on flat sets (6 dependent rows); what
+    the iterates gain in the null space of S (that of C^T, as w > 0) does not reach
+    dG = w C^T lam. On nearly flat curved sets it is slightly inconsistent and the iterations
+    diverge after a while. None (the caller then factorises S) if they do not reach a relative
+    residual of 1e-13 within MATRIX_FREE_ITERATIONS, stall or diverge (MATRIX_FREE_CHECK,
     MATRIX_FREE_STALL), or if the true residual of the result exceeds 1e-11."""
-    Ct = C.T  # a view of the same arrays: no copy
-    m, k = C.shape
-    diag = np.zeros(m)  # diag(S) = sum_j w_j C_ij^2, by blocks of columns of C (CSC)
-    cuts = np.linspace(0, k, min(GRAM_BLOCKS, max(k, 1)) + 1).astype(np.int64)
-    for j0, j1 in zip(cuts[:-1], cuts[1:]):
-        p0, p1 = C.indptr[j0], C.indptr[j1]
-        wj = np.repeat(w[j0:j1], np.diff(C.indptr[j0:j1 + 1]))
-        diag += np.bincount(C.indices[p0:p1], C.data[p0:p1] ** 2 * wj, minlength=m)
-        del wj
-
-    def apply(v):  # S v = C (w * C^T v), the product scaled in place (one 2 npv temporary)
-        u = Ct @ v
-        u *= w
-        return C @ u
-
-    op = spla.LinearOperator((C.shape[0], C.shape[0]), matvec=apply, dtype=float)
+    m = len(target)
+    op = spla.LinearOperator((m, m), matvec=product, dtype=float)
     norm_b = float(np.linalg.norm(target))
     watch = {"it": 0, "best": np.inf, "at": 0}
 
