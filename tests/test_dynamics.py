@@ -265,3 +265,42 @@ def test_prescribed_rotation_is_met_exactly_at_every_step(steel, normal_filter):
             check()
         sol.step(sol.nsteps // 3 - 20)
         check()
+
+
+@pytest.mark.parametrize("normal_filter, damping", [(0.01, 0.0), (0.0, 500.0)])
+def test_after_a_step_the_workspace_holds_the_forces_of_the_new_state(steel, normal_filter,
+                                                                      damping):
+    """The step loop keeps its new velocities and the normal filter's scratch in force arrays
+    that are dead while they are used (Workspace.allocate: v_new in f_cons, omega_new in S,
+    the filter's work in e_hg). After every step the workspace must still hold the forces,
+    moments, hourglass energies and stresses of the new state, bit for bit those of a fresh
+    evaluation, and the state must be that of separate arrays (a loaded, supported strip in
+    motion, with and without the filter, with mass damping)."""
+    from sphshell.explicit import Workspace
+
+    g = rectangular_plate(30.0, 10.0, 16, 6)
+    m = model_from_geometry(g, 1.0, steel)
+    conds = [Support(g.sets["x0"], ("clamped",)),
+             Force(g.sets["x1"], (0, 2.0, 5.0), smooth_step(2e-5), distributed=True)]
+    s = ExplicitSettings(duration=1e-4, normal_filter=normal_filter, damping=damping)
+    shared = ExplicitSolver(m, conds, s)
+    assert shared.ws.v_new is shared.ws.f_cons and shared.ws.omega_new is shared.ws.S
+    separate = ExplicitSolver(m, conds, s)
+    ws = separate.ws
+    ws.v_new, ws.omega_new, ws.work = (np.zeros_like(ws.f_cons), np.zeros_like(ws.S),
+                                       np.zeros_like(ws.e_hg))
+    for sol in (shared, separate):
+        sol.state.v[:] = 200.0 * np.sin(m.positions[:, :1] / 5.0) * m.normals
+        sol.state.v[g.sets["x0"]] = 0.0
+        sol.refresh_forces()
+    for _ in range(3):
+        for sol in (shared, separate):
+            sol.step(7)
+        fresh = internal_forces(shared.mech, shared.state.x, shared.state.d, shared.state.v,
+                                Workspace.allocate(m.n, outputs=False))
+        for name in ("f_cons", "f_visc", "tau", "energy", "e_hg", "S", "P", "Q", "grad_x"):
+            assert np.array_equal(getattr(shared.ws, name), getattr(fresh, name)), name
+        for name in ("x", "v", "R", "d", "omega"):
+            assert np.array_equal(getattr(shared.state, name), getattr(separate.state, name))
+        assert np.array_equal(shared.ws.acc, separate.ws.acc)
+        assert np.array_equal(shared.ws.reaction_force, separate.ws.reaction_force)

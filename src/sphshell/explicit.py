@@ -139,7 +139,7 @@ class Workspace:
     tau: np.ndarray  # (n, 3) internal moments
     v_new: np.ndarray  # (n, 3) v_{n+1/2}; then the filtered directors (normal filter scratch)
     omega_new: np.ndarray  # (n, 3) omega_{n+1/2}
-    work: np.ndarray  # (n,) normal-filter work per particle
+    work: np.ndarray  # (n,) normal-filter work per particle (these three: see allocate)
     reaction_force: np.ndarray  # (r, 3) support reactions, row reaction_rows[a] of particle a
     reaction_moment: np.ndarray  # (r, 3)
     reaction_rows: np.ndarray  # (n,) int32 row of each particle in the reactions, -1: none
@@ -150,7 +150,16 @@ class Workspace:
         """Zeroed arrays for n particles; outputs=False leaves grad_d, strains and resultants
         empty. ``supported`` (n,) bool: the particles that can have reactions (constrained),
         which alone get rows of reaction_force and reaction_moment (the explicit solver: 48
-        bytes per free particle less); None: one row per particle, row a for particle a."""
+        bytes per free particle less); None: one row per particle, row a for particle a.
+
+        The step loop's scratch shares the arrays of forces that are dead while it is in use
+        (56 bytes per particle less; the results are bit-identical): v_new is f_cons, which the
+        velocity update reads, particle by particle, before it writes v_new there, and the
+        next force pass overwrites (the filtered directors go there too, once v_new is copied
+        to v); omega_new is S, the force pass's own dPi/dd, which only the force pass reads;
+        work is e_hg, the hourglass energies, which the step does not read and the next force
+        pass forms again (the step ends with that pass, so f_cons, S and e_hg describe the
+        state after every step). So the step's v_new and omega_new do not outlast it."""
         z = np.zeros
         m = n if outputs else 0
         if supported is None:
@@ -159,9 +168,10 @@ class Workspace:
             supported = np.asarray(supported, bool)
             rows = np.where(supported, np.cumsum(supported) - 1, -1).astype(np.int32)
         r = int(rows.max(initial=-1)) + 1
-        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), z((n, 3)), z((m, 8)),
-                   z((m, 8)), z(n), z((n, 3)), z(n), z((n, 3)), z((n, 3)), z((n, 3)), z((n, 3)),
-                   z(n), z((r, 3)), z((r, 3)), rows, z(6))
+        S, e_hg, f_cons = z((n, 3)), z(n), z((n, 3))
+        return cls(z((n, 3, 2)), z((m, 3, 2)), z((n, 3, 2)), z((n, 3, 2)), S, z((m, 8)),
+                   z((m, 8)), z(n), z((n, 3)), e_hg, f_cons, z((n, 3)), f_cons, S, e_hg,
+                   z((r, 3)), z((r, 3)), rows, z(6))
 
     def as_tuple(self):
         return (self.grad_x, self.grad_d, self.P, self.Q, self.S, self.resultants, self.strains,

@@ -750,9 +750,15 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     curv = _symmetric_components(0.5 * (AD + np.transpose(AD, (0, 2, 1))))
     shear = np.einsum("nka,nk->na", grad_X, Nrm)
     basis_inv = np.linalg.inv(np.concatenate([grad_X, Nrm[:, :, None]], axis=2))  # [A1 A2 N]^-1
-    return Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing, nb,
-                 G, gsum, K, metric, curv, shear, basis_inv, W, cells or [], dict(sets or {}),
-                 hourglass_normal)
+    model = Model(X, Nrm, np.ascontiguousarray(frames[:, 0]), areas, t, material, h, spacing,
+                  nb, G, gsum, K, metric, curv, shear, basis_inv, W, cells or [],
+                  dict(sets or {}), hourglass_normal)
+    # the set-up's temporaries freed, their heap handed back: what is allocated next (the
+    # solver's arrays, the time-step estimate) does not land beside freed but resident memory
+    # (plate 25 000: 1.32 -> 0.95 kB per particle resident after the model, for 0.92 held)
+    del grad_X, grad_N, gsum, J, K, metric, AD, curv, shear, basis_inv, W, G, frames
+    release_freed_memory()
+    return model
 
 
 def model_from_geometry(geometry: SurfaceGeometry, thickness, material: ElasticMaterial, *,
