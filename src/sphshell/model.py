@@ -714,7 +714,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     if hourglass_normal == "auto":
         hourglass_normal = "director" if gradient_order == 2 else "membrane"
 
-    def weights():
+    def weights(frames=frames):
         return _gradient_weights(X, frames, areas, h, nb, gradient_order, source)
     G, quadratic = weights()
     grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
@@ -726,7 +726,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
         # at 500 x 500, one run each on a shared machine)
         del grad_X, grad_N, gsum, G
         G, _ = integration_consistent_weights(X, frames, areas, spacing, h, nb,
-                                              lambda: weights()[0],
+                                              lambda form=weights: form()[0],
                                               boundary_vectors(X, Nrm, cells), quadratic)
         release_freed_memory()  # the factorisation's freed heap, before what follows allocates
         grad_X, grad_N, gsum = reference_gradients(X, Nrm, G, nb)
@@ -756,7 +756,7 @@ def model_from_arrays(positions, normals, areas, thickness, material: ElasticMat
     # the set-up's temporaries freed, their heap handed back: what is allocated next (the
     # solver's arrays, the time-step estimate) does not land beside freed but resident memory
     # (plate 25 000: 1.32 -> 0.95 kB per particle resident after the model, for 0.92 held)
-    del grad_X, grad_N, gsum, J, K, metric, AD, curv, shear, basis_inv, W, G, frames
+    del grad_X, grad_N, gsum, J, K, metric, AD, curv, shear, basis_inv, W, G, frames, weights
     release_freed_memory()
     return model
 
