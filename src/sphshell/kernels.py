@@ -1,4 +1,5 @@
-"""Compiled hot loops: internal forces of the SPH shell and the explicit time-step loop.
+"""Compiled hot loops: internal forces of the SPH shell and the explicit time-step loop (and,
+for the set-up, the integration correction's constraint pass, :func:`constraint_pass`).
 
 Discrete form. The internal forces are the exact derivatives of the discrete strain energy
 
