@@ -217,19 +217,30 @@ def test_matrix_free_correction_gives_up_early_on_a_nearly_flat_curved_set(monke
     assert np.array_equal(free.grad_weights, factorised.grad_weights)
 
 
-@pytest.mark.parametrize("quadratic", [False, True])
-def test_the_compiled_constraint_operator_is_the_integration_constraint(quadratic):
+@pytest.mark.parametrize("quadratic, warp", [(False, 0.0), (True, 0.0), (True, 0.05)])
+def test_the_compiled_constraint_operator_is_the_integration_constraint(quadratic, warp):
     """The correction's constraint matrix C is never stored on the matrix-free path: compiled
-    passes form its columns (sphshell.kernels.constraint_pass, constraint_product). Checked
+    passes form its columns (sphshell.kernels.constraint_pass). Checked
     against the constraint itself, formed independently in NumPy for a random weight change
     dG on an irregular patch (some particles with quadratic monomials): C dG gives, row by row,
     sum_b dG_ab m_ab / spacing_a (m: the tangent coordinates, and their quadratic monomials over
     h_a) and the tangent components of the change of R_b = sum_a A_a G_ab - A_b sum_c G_bc,
-    over A_b; and the operator's product, diagonal and update against the assembled C."""
-    from sphshell.model import _ConstraintOperator
+    over A_b; and the operator's product, diagonal and update against the assembled C. Each
+    particle's tangent t1 is turned by a random angle, and one patch is warped, so that the
+    frames of a pair differ (with the generator's common frames t_k(b) . t_i(a) is 0 or 1)."""
+    from sphshell.model import _ConstraintOperator, model_from_arrays
 
-    m = model_from_geometry(_patch(True), 1.0, STEEL, integration_correction=False)
+    g = _patch(True)
     rng = np.random.default_rng(11)
+    X = g.positions.copy()
+    X[:, 2] = warp * (X[:, 0] - 20.0) * (X[:, 1] - 20.0) / 40.0  # a saddle, slopes up to 0.05
+    N = np.stack([-warp * (X[:, 1] - 20.0) / 40.0, -warp * (X[:, 0] - 20.0) / 40.0,
+                  np.ones(len(X))], axis=1)
+    N /= np.linalg.norm(N, axis=1, keepdims=True)
+    angle = rng.uniform(0.0, 2.0 * np.pi, len(X))
+    T = np.stack([np.cos(angle), np.sin(angle), np.zeros(len(X))], axis=1)
+    m = model_from_arrays(X, N, g.areas, 1.0, STEEL, tangents=T, spacing=g.spacing,
+                          cells=g.cells, integration_correction=False)
     n, nb, X, F = m.n, m.neighbours, m.positions, m.frames[:, :2]
     need = np.sort(rng.choice(n, n // 2, replace=False))
     quad = rng.random(n) < 0.5 if quadratic else None

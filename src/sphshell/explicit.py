@@ -156,7 +156,8 @@ class Workspace:
         (56 bytes per particle less; the results are bit-identical): v_new is f_cons, which the
         velocity update reads, particle by particle, before it writes v_new there, and the
         next force pass overwrites (the filtered directors go there too, once v_new is copied
-        to v); omega_new is S, the force pass's own dPi/dd, which only the force pass reads;
+        to v); omega_new is S, the force pass's own dPi/dd, which in the step only the force
+        pass reads (outside it, sphshell.tangent reads the S of a force evaluation);
         work is e_hg, the hourglass energies, which the step does not read and the next force
         pass forms again (the step ends with that pass, so f_cons, S and e_hg describe the
         state after every step). So the step's v_new and omega_new do not outlast it."""

@@ -15,8 +15,9 @@ lock while it compiles, so threads cannot share the work.
 2. meanwhile this process compiles its share of the force pass first (the gather of a chunk
    range, :func:`compile_force_share`, which the helper finds in the cache when it gets
    there; not where the model's set-up has just compiled the integration correction's
-   constraint pass here, about 1 s: the helper then compiles it), then the parts of the step loop (velocity update, constraints, energy pass,
-   configuration update, normal filter) by calling them on the same tiny model with the
+   constraint pass here, about 1 s: the helper then compiles it), then the parts of the
+   step loop (velocity update, constraints, energy pass, configuration update, normal
+   filter) by calling them on the same tiny model with the
    argument types the step loop passes, then the step loop itself, which takes the force pass
    as a first-class function and so is compiled without it (:func:`sphshell.kernels.
    advance_entry`: no wait for the helper), and the field output's rotation vectors; then it

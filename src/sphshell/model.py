@@ -433,7 +433,7 @@ class _ConstraintOperator:
     more than the rest of the model's set-up). Columns: the changes of the weights of the pairs
     of the particles ``need`` along t1 and t2; rows (compact, :attr:`used` their full numbers
     0 .. base + 2n): reproduction (a, i, m), nm monomials per particle and tangent direction
-    (5 where some correct particle has quadratic weights, else 2), then integration (b, k)
+    (5 where some corrected particle has quadratic weights, else 2), then integration (b, k)
     from ``base``."""
 
     def __init__(self, need, nb: NeighbourList, X, frames, areas, h, scale, quadratic=None):

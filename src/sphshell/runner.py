@@ -38,7 +38,9 @@ def model_summary(built: BuiltCase, solver: ExplicitSolver) -> dict:
     m = built.model
     counts = m.neighbours.counts
     mech, st = solver.mech, solver.state
-    nbytes = (m.nbytes + sum(a.nbytes for a in solver.ws.as_tuple())
+    # each array once: the step loop's scratch shares force arrays (Workspace.allocate)
+    workspace = {id(a): a for a in solver.ws.as_tuple()}.values()
+    nbytes = (m.nbytes + sum(a.nbytes for a in workspace)
               + sum(a.nbytes for a in (mech.mass, mech.inertia))
               + sum(a.nbytes for a in (st.x, st.v, st.R, st.d, st.omega)))
     ts = solver.time_step
