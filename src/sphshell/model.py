@@ -660,14 +660,6 @@ def _symmetric_components(T: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(np.stack([T[:, 0, 0], T[:, 1, 1], T[:, 0, 1]], axis=1))
 
 
-def symmetric_tensors(c: np.ndarray) -> np.ndarray:
-    """(n, 2, 2) symmetric tensors from their (n, 3) components 11, 22, 12."""
-    T = np.empty((len(c), 2, 2))
-    T[:, 0, 0], T[:, 1, 1] = c[:, 0], c[:, 1]
-    T[:, 0, 1] = T[:, 1, 0] = c[:, 2]
-    return T
-
-
 def model_from_arrays(positions, normals, areas, thickness, material: ElasticMaterial, *,
                       tangents=None, spacing=None, h_factor: float = DEFAULT_H_FACTOR,
                       cells=None, sets=None, source: str = "model",
