@@ -454,22 +454,23 @@ class _ConstraintOperator:
         self._none = np.empty(0)
         self._no_index = np.empty(0, ix)
         self._no_G = np.empty((0, 2))
+        self.compact = self._no_index  # (ROWS reads no compact numbers)
         mark = np.zeros(self.base + 2 * n)
-        self._pass(CONSTRAINT_ROWS, self._no_index, self._none, mark)
+        self._pass(CONSTRAINT_ROWS, self._none, mark)
         self.used = np.flatnonzero(mark)  # the rows that occur
         del mark
         self.compact = np.zeros(self.base + 2 * n, ix)
         self.compact[self.used] = np.arange(len(self.used))
 
-    def _pass(self, mode, compact, v, out, indices=None, G=None):
-        constraint_pass(mode, *self._args, compact, v, out,
+    def _pass(self, mode, v, out, indices=None, G=None):
+        constraint_pass(mode, *self._args, self.compact, v, out,
                         self._no_index if indices is None else indices,
                         self._no_G if G is None else G)
 
     def weights(self) -> np.ndarray:
         """(columns,) the metric W of the smallest change, W_ab A_b for both columns of a pair."""
         out = np.empty(self.columns)
-        self._pass(CONSTRAINT_WEIGHTS, self.compact, self._none, out)
+        self._pass(CONSTRAINT_WEIGHTS, self._none, out)
         return out
 
     def matrix(self) -> sp.csc_matrix:
@@ -481,26 +482,25 @@ class _ConstraintOperator:
         if nnz < np.iinfo(jx).max:
             indptr = indptr.astype(jx)
         data, indices = np.empty(nnz), np.empty(nnz, jx)
-        self._pass(CONSTRAINT_ASSEMBLE, self.compact, self._none, data, indices)
+        self._pass(CONSTRAINT_ASSEMBLE, self._none, data, indices)
         return sp.csc_matrix((data, indices, indptr), shape=(len(self.used), self.columns),
                              copy=False)
 
     def diagonal(self) -> np.ndarray:
         """diag(C W C^T)."""
         out = np.empty(len(self.used))
-        self._pass(CONSTRAINT_DIAGONAL, self.compact, self._none, out)
+        self._pass(CONSTRAINT_DIAGONAL, self._none, out)
         return out
 
     def product(self, v) -> np.ndarray:
         """C W C^T v."""
         out = np.empty(len(self.used))
-        self._pass(CONSTRAINT_PRODUCT, self.compact, np.ascontiguousarray(v, float), out)
+        self._pass(CONSTRAINT_PRODUCT, np.ascontiguousarray(v, float), out)
         return out
 
     def add_change(self, G, lam) -> None:
         """G += W C^T lam on the active pairs' weights (G: (npairs, 2), C-contiguous)."""
-        self._pass(CONSTRAINT_UPDATE, self.compact, np.ascontiguousarray(lam, float),
-                   self._none, G=G)
+        self._pass(CONSTRAINT_UPDATE, np.ascontiguousarray(lam, float), self._none, G=G)
 
 
 def _solve_matrix_free(product, diag, target):
